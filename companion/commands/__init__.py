@@ -1,0 +1,1 @@
+"""Sub-commands of the ``companion`` CLI; each module has ``register(subparsers)``."""

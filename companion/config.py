@@ -1,0 +1,337 @@
+"""Configuration: one YAML file loaded into frozen, typed dataclasses.
+
+Defaults ship inside the package (``companion/data/default_config.yaml`` mirrors the dataclass defaults and
+is checked against them by a test). Unknown keys, wrong types and out-of-range values raise ``ConfigError``
+with one line naming the file, the key path and what was expected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+from companion.errors import ConfigError
+
+__all__ = [
+    "DEFAULT_CONFIG_PATH",
+    "CameraConfig",
+    "Config",
+    "DetectorConfig",
+    "GuidanceConfig",
+    "LocalizationConfig",
+    "MavlinkConfig",
+    "RecordConfig",
+    "config_to_dict",
+    "load_config",
+    "parse_config",
+]
+
+DEFAULT_CONFIG_PATH = Path("/etc/companion/config.yaml")
+T = TypeVar("T")
+
+
+def _f(default: Any, lo: float | None = None, hi: float | None = None, choices: tuple[str, ...] | None = None,
+       length: int | None = None, doc: str = "") -> Any:
+    meta = {"min": lo, "max": hi, "choices": choices, "length": length, "doc": doc}
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: default, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    source: str = _f("synthetic", choices=("realsense", "bag", "mcap", "synthetic"),
+                     doc="frame source: live D455, RealSense recording, MCAP recording or the synthetic D455")
+    path: str | None = _f(None, doc="recording path for source bag / mcap")
+    serial: str | None = _f(None, doc="RealSense serial number (None: first device)")
+    scenario: str = _f("paper-table5", doc="scenario name or file for the synthetic camera")
+    width_px: int = _f(848, 16, 4096)
+    height_px: int = _f(480, 16, 4096)
+    fps: int = _f(30, 1, 120)
+    intrinsics: tuple[float, ...] | None = _f(None, length=4, doc="override [fx, fy, cx, cy] in pixels")
+    R_body_cam: tuple[tuple[float, ...], ...] = _f(
+        ((0.0, -1.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, 1.0)), length=3,
+        doc="rotation camera (optical) -> body (FRD); default looks down, image top toward the nose")
+    t_body_cam_m: tuple[float, ...] = _f((0.0, 0.0, 0.0), length=3, doc="camera origin in the body frame, m")
+    frame_timeout_s: float = _f(1.0, 0.05, 30.0)
+    color_topic: str = _f("/camera/camera/color/image_raw")
+    depth_topic: str = _f("/camera/camera/aligned_depth_to_color/image_raw")
+    info_topic: str = _f("/camera/camera/color/camera_info")
+    max_depth_m: float = _f(10.0, 0.5, 100.0)
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    model: str | None = _f(None, doc="ONNX model path (None: the model shipped in the package)")
+    score_threshold: float = _f(0.35, 0.0, 1.0)
+    nms_iou: float = _f(0.5, 0.0, 1.0)
+    num_classes: int = _f(1, 1, 1000)
+    class_id: int = _f(0, 0, 999, doc="the class that is the splicing sleeve")
+    threads: int = _f(2, 1, 64)
+    max_detections: int = _f(20, 1, 1000)
+
+
+@dataclass(frozen=True)
+class LocalizationConfig:
+    roi_margin_px: float = _f(6.0, 0.0, 200.0, doc="delta of paper eq. 8, pixels")
+    roi_margin_frac: float = _f(0.15, 0.0, 2.0, doc="extra margin as a fraction of the box width")
+    kmeans_k: int = _f(3, 1, 8)
+    kmeans_iters: int = _f(12, 1, 100)
+    min_cluster_px: int = _f(20, 1, 100000)
+    min_depth_samples: int = _f(5, 1, 10000)
+    max_depth_m: float = _f(10.0, 0.5, 100.0)
+    min_depth_m: float = _f(0.3, 0.0, 10.0)
+    tracker_gate_sigma: float = _f(4.0, 1.0, 50.0)
+    tracker_min_observations: int = _f(8, 1, 1000)
+    tracker_confident_sigma_m: float = _f(0.05, 0.001, 10.0)
+    tracker_confident_sigma_yaw_deg: float = _f(3.0, 0.01, 90.0)
+    tracker_meas_sigma_m: float = _f(0.03, 0.0001, 10.0, doc="base per-observation position noise")
+    tracker_meas_sigma_yaw_deg: float = _f(2.0, 0.01, 90.0)
+    tracker_reset_after_rejects: int = _f(15, 1, 1000, doc="consecutive rejected observations before re-init")
+    expected_length_m: tuple[float, ...] = _f((0.2, 2.0), length=2, doc="plausible sleeve length range, m")
+    expected_diameter_m: tuple[float, ...] = _f((0.01, 0.2), length=2, doc="plausible sleeve diameter range, m")
+
+
+@dataclass(frozen=True)
+class GuidanceConfig:
+    rate_hz: float = _f(20.0, 2.5, 100.0, doc="setpoint stream rate (PX4 needs > 2 Hz)")
+    dock_height_m: float = _f(1.0, 0.3, 10.0)
+    delta_m: float = _f(0.5, 0.0, 10.0, doc="the mid waypoint is dock_height_m + delta_m above the sleeve")
+    dock_point_body_m: tuple[float, ...] = _f((0.0, 0.0, 0.0), length=3,
+                                              doc="the docking point in the body frame, m")
+    max_speed_h_mps: float = _f(1.0, 0.05, 10.0)
+    max_speed_v_mps: float = _f(0.5, 0.05, 5.0)
+    max_yaw_rate_dps: float = _f(30.0, 1.0, 360.0)
+    offboard_warmup_s: float = _f(1.0, 0.1, 10.0, doc="stream this long before requesting OFFBOARD")
+    identify_timeout_s: float = _f(20.0, 1.0, 600.0)
+    position_tolerance_m: float = _f(0.05, 0.005, 2.0)
+    yaw_tolerance_deg: float = _f(2.0, 0.1, 45.0)
+    hold_time_s: float = _f(2.0, 0.0, 60.0)
+    target_lost_hold_s: float = _f(1.0, 0.0, 60.0, doc="hold this long after the target is lost")
+    target_lost_abort_s: float = _f(5.0, 0.1, 600.0, doc="abort after the target is lost this long")
+    frame_stale_s: float = _f(0.5, 0.05, 60.0)
+    link_timeout_s: float = _f(1.5, 0.1, 60.0)
+    min_clearance_m: float = _f(0.9, 0.1, 10.0, doc="envelope: never below this height above the sleeve")
+    max_radius_m: float = _f(10.0, 0.5, 200.0, doc="envelope: never beyond this from the arming pose")
+    max_step_m: float = _f(0.25, 0.01, 5.0, doc="envelope: largest setpoint move per tick")
+    abort_climb_m: float = _f(3.0, 0.0, 50.0, doc="abort climbs to this height above the last estimate")
+    abort_hold_s: float = _f(3.0, 0.0, 600.0)
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    url: str = _f("udpin:127.0.0.1:14540", doc="autopilot link (also carries the GCS through mavlink-router)")
+    gcs_url: str | None = _f(None, doc="optional direct ground-station link, e.g. udpin:0.0.0.0:14560")
+    system_id: int = _f(1, 1, 255, doc="our system id (the vehicle's)")
+    component_id: int = _f(191, 1, 255)
+    autopilot_system_id: int = _f(1, 1, 255)
+    autopilot_component_id: int = _f(1, 0, 255)
+    gcs_system_ids: tuple[int, ...] = _f((255,), doc="ground stations allowed to arm the approach")
+    signing_key_file: str | None = _f(None, doc="32-byte MAVLink 2 signing key (file mode 0600)")
+    heartbeat_timeout_s: float = _f(1.5, 0.2, 60.0)
+    baud: int = _f(921600, 1200, 12000000)
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    frame_decimation: int = _f(1, 1, 1000, doc="record every n-th camera frame")
+    compress_color: bool = _f(False, doc="store colour as PNG CompressedImage instead of raw rgb8")
+
+
+@dataclass(frozen=True)
+class Config:
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    localization: LocalizationConfig = field(default_factory=LocalizationConfig)
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
+    log_level: str = _f("info", choices=("debug", "info", "warning", "error"))
+
+
+# ----------------------------------------------------------------------------------------------- parsing
+
+def _type_name(tp: Any) -> str:
+    if tp is type(None):
+        return "null"
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_type_name(a) for a in typing.get_args(tp))
+    if origin is tuple:
+        args = typing.get_args(tp)
+        inner = _type_name(args[0]) if args else "any"
+        return f"a list of {inner}"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _convert(value: Any, tp: Any, path: str, where: str, meta: dict[str, Any]) -> Any:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _convert(value, a, path, where, meta)
+            except ConfigError:
+                if len([x for x in args if x is not type(None)]) == 1:
+                    raise
+        raise ConfigError(f"{where}: {path}: expected {_type_name(tp)}, got {value!r}")
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: {path}: expected a mapping, got {type(value).__name__}")
+        return _build(tp, value, path, where)  # type: ignore[arg-type]
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: {path}: expected {_type_name(tp)}, got {value!r}")
+        n = meta.get("length")
+        if n is not None and len(value) != n:
+            raise ConfigError(f"{where}: {path}: expected {n} items, got {len(value)}")
+        (inner,) = typing.get_args(tp)[:1]
+        sub = {k: v for k, v in meta.items() if k in ("min", "max")}
+        out = tuple(_convert(v, inner, f"{path}[{i}]", where, sub) for i, v in enumerate(value))
+        if typing.get_origin(inner) is tuple:
+            for i, row in enumerate(out):
+                if n is not None and len(row) != n:
+                    raise ConfigError(f"{where}: {path}[{i}]: expected {n} items, got {len(row)}")
+        return out
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: {path}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: {path}: expected an integer, got {value!r}")
+        _check_range(float(value), path, where, meta)
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: {path}: expected a number, got {value!r}")
+        v = float(value)
+        if not math.isfinite(v):
+            raise ConfigError(f"{where}: {path}: expected a finite number, got {value!r}")
+        _check_range(v, path, where, meta)
+        return v
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: {path}: expected a string, got {value!r}")
+        choices = meta.get("choices")
+        if choices and value not in choices:
+            raise ConfigError(f"{where}: {path}: expected one of {', '.join(choices)}, got {value!r}")
+        return value
+    raise ConfigError(f"{where}: {path}: unsupported type {tp!r}")  # pragma: no cover - schema bug
+
+
+def _check_range(v: float, path: str, where: str, meta: dict[str, Any]) -> None:
+    lo, hi = meta.get("min"), meta.get("max")
+    if (lo is not None and v < lo) or (hi is not None and v > hi):
+        raise ConfigError(f"{where}: {path}: expected a value in [{lo}, {hi}], got {v:g}")
+
+
+def _build(cls: type[T], data: dict[str, Any], prefix: str, where: str) -> T:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    for key in data:
+        if key not in fields:
+            known = ", ".join(sorted(fields))
+            raise ConfigError(f"{where}: {prefix}{key}: unknown key (expected one of: {known})")
+    kwargs = {}
+    for name, value in data.items():
+        kwargs[name] = _convert(value, hints[name], f"{prefix}{name}", where, dict(fields[name].metadata))
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"{where}: {prefix.rstrip('.') or 'config'}: {err}") from err
+
+
+def parse_config(data: Any, where: str = "<config>") -> Config:
+    """Validate a decoded YAML document into ``Config``."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping at the top level, got {type(data).__name__}")
+    out = {}
+    hints = typing.get_type_hints(Config)
+    for key, value in data.items():
+        if not isinstance(key, str):
+            raise ConfigError(f"{where}: {key!r}: keys must be strings")
+        if key not in hints:
+            known = ", ".join(f.name for f in dataclasses.fields(Config))
+            raise ConfigError(f"{where}: {key}: unknown key (expected one of: {known})")
+        tp = hints[key]
+        if dataclasses.is_dataclass(tp):
+            if value is None:
+                value = {}
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}: {key}: expected a mapping, got {type(value).__name__}")
+            out[key] = _build(tp, value, f"{key}.", where)  # type: ignore[arg-type]
+        else:
+            meta = dict(next(f for f in dataclasses.fields(Config) if f.name == key).metadata)
+            out[key] = _convert(value, tp, key, where, meta)
+    cfg = Config(**out)
+    _cross_check(cfg, where)
+    return cfg
+
+
+def _cross_check(cfg: Config, where: str) -> None:
+    import numpy as np
+
+    R = np.asarray(cfg.camera.R_body_cam, dtype=np.float64)
+    if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0.99:
+        raise ConfigError(f"{where}: camera.R_body_cam: expected a 3x3 rotation matrix (orthonormal, det +1)")
+    if cfg.camera.source in ("bag", "mcap") and not cfg.camera.path:
+        raise ConfigError(f"{where}: camera.path: required when camera.source is {cfg.camera.source}")
+    g = cfg.guidance
+    if g.min_clearance_m > g.dock_height_m:
+        raise ConfigError(f"{where}: guidance.min_clearance_m: expected at most dock_height_m "
+                          f"({g.dock_height_m:g}), got {g.min_clearance_m:g}")
+    if g.target_lost_abort_s < g.target_lost_hold_s:
+        raise ConfigError(f"{where}: guidance.target_lost_abort_s: expected at least target_lost_hold_s")
+    lo, hi = cfg.localization.expected_length_m
+    if not 0 < lo < hi:
+        raise ConfigError(f"{where}: localization.expected_length_m: expected 0 < min < max, got {lo}, {hi}")
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Load a YAML file (None: the built-in defaults)."""
+    if path is None:
+        return Config()
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError as err:
+        raise ConfigError(f"{p}: no such file") from err
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{p}: cannot read: {err}") from err
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(err, "problem", None) or "invalid YAML"
+        raise ConfigError(f"{p}: not valid YAML{at}: {problem}") from err
+    return parse_config(data, str(p))
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, tuple):
+        return [_plain(x) for x in v]
+    return v
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """A plain dict (lists, not tuples) that ``parse_config`` reads back to an equal Config."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        out[f.name] = config_to_dict(v) if dataclasses.is_dataclass(v) else _plain(v)
+    return out

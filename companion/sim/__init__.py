@@ -1,0 +1,1 @@
+"""Simulation: the synthetic D455 renderer, scenarios and the kinematic PX4-like vehicle."""
