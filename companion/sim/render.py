@@ -1,0 +1,423 @@
+"""The synthetic D455: analytic ray casting of a ground plane, conductors and splicing sleeves in numpy.
+
+Rays are cast per pixel with camera-frame direction (x_n, y_n, 1), so the ray parameter of a hit *is* the
+depth Z along the optical axis, which is what a D455 aligned depth image holds.
+
+Scene (local NED, metres): a horizontal ground plane at ``ground_z_ned_m`` with a procedural texture,
+horizontal conductors (long cylinders), and sleeves (finite metallic cylinders coaxial with a conductor).
+Depth error model (``DepthModel``): noise sigma = k * Z^2 (k = 0.005 /m gives 2 % RMS at 4 m), part white and
+part spatially correlated, no data below ``min_depth_m`` or beyond ``max_depth_m``, dropouts on thin
+surfaces (projected diameter below a few pixels), on specular highlights, at depth edges, and speckle.
+Image effects: exposure gain, Gaussian blur, colour noise, fog.
+
+Ground truth per sleeve: the minimum-area rectangle of its *visible* silhouette (``OrientedBox``), the visible
+fraction (visible pixels over the pixels of its unoccluded, unclipped silhouette, computed by extending the
+ray grid beyond the image over the sleeve's projected bounds), and its true pose.
+
+Everything is deterministic for a given (renderer seed, frame seq).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from companion.domain import CameraIntrinsics, OrientedBox, RGBDFrame, Vec3
+from companion.sim.scenario import Run
+from companion.sim.textures import GROUND_STYLES, make_ground_texture
+
+__all__ = [
+    "ConductorGeom",
+    "DepthModel",
+    "ImageEffects",
+    "RenderResult",
+    "Renderer",
+    "SceneSpec",
+    "SleeveGeom",
+    "SleeveTruth",
+    "d455_intrinsics",
+    "random_scene",
+]
+
+F32 = npt.NDArray[np.float32]
+F64 = npt.NDArray[np.float64]
+
+
+def d455_intrinsics(width_px: int = 848, height_px: int = 480) -> CameraIntrinsics:
+    """D455-like colour intrinsics: about 90 deg horizontal field of view at 848x480."""
+    return CameraIntrinsics.from_hfov(width_px, height_px, 90.0)
+
+
+@dataclass(frozen=True)
+class SleeveGeom:
+    p_ned_m: Vec3
+    yaw_rad: float  # heading of the axis (horizontal)
+    length_m: float = 0.6
+    diameter_m: float = 0.06
+
+    @property
+    def axis_ned(self) -> Vec3:
+        return (math.cos(self.yaw_rad), math.sin(self.yaw_rad), 0.0)
+
+
+@dataclass(frozen=True)
+class ConductorGeom:
+    p_ned_m: Vec3  # a point on the axis
+    yaw_rad: float
+    diameter_m: float = 0.03
+    half_length_m: float = 80.0
+
+
+@dataclass(frozen=True)
+class DepthModel:
+    noise_k_per_m: float = 0.005  # sigma = k * Z^2
+    correlated_fraction: float = 0.6  # share of the variance that is spatially smooth
+    min_depth_m: float = 0.5
+    max_depth_m: float = 10.0
+    thin_px: float = 3.0  # surfaces narrower than this (projected) drop out often
+    thin_dropout: float = 0.6
+    specular_dropout: float = 0.5
+    edge_dropout: float = 0.35
+    speckle_dropout: float = 0.01
+
+
+@dataclass(frozen=True)
+class ImageEffects:
+    exposure_gain: float = 1.0
+    blur_sigma_px: float = 0.0
+    color_noise_sigma: float = 2.0
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    sleeves: tuple[SleeveGeom, ...]
+    conductors: tuple[ConductorGeom, ...]
+    ground: str = "farmland"
+    ground_z_ned_m: float = 0.0
+    sun_dir_ned: Vec3 = (0.3, 0.2, -0.93)  # unit vector toward the sun (up = -z)
+    fog_visibility_m: float = math.inf  # distance at which fog hides ~95 % of the scene
+    seed: int = 0
+    texture_m_per_px: float = 0.03
+    sleeve_albedo_bgr: Vec3 = (175.0, 178.0, 182.0)
+    conductor_albedo_bgr: Vec3 = (120.0, 122.0, 125.0)
+
+    @staticmethod
+    def from_run(run: Run, ground_z_ned_m: float = 0.0) -> SceneSpec:
+        s = run.sleeve
+        sleeve = SleeveGeom(s.position_ned_m, s.yaw_rad, s.length_m, s.diameter_m)
+        axis = np.array(sleeve.axis_ned)
+        right = np.array([-axis[1], axis[0], 0.0])
+        conductors = [ConductorGeom(s.position_ned_m, s.yaw_rad, run.conductor.diameter_m)]
+        for off in run.conductor.extra_offsets_m:
+            p = np.asarray(s.position_ned_m) + off * right
+            conductors.append(ConductorGeom((float(p[0]), float(p[1]), float(p[2])), s.yaw_rad,
+                                            run.conductor.diameter_m))
+        return SceneSpec((sleeve,), tuple(conductors), ground=run.ground, ground_z_ned_m=ground_z_ned_m,
+                         seed=run.seed)
+
+
+def random_scene(rng: np.random.Generator, with_sleeve: bool = True) -> SceneSpec:
+    """A varied scene for training data: ground style, sleeve size and yaw, extra conductors, sun, fog."""
+    yaw = float(rng.uniform(-math.pi, math.pi))
+    height = float(rng.uniform(8.0, 25.0))
+    p = (float(rng.uniform(-5, 5)), float(rng.uniform(-5, 5)), -height)
+    length = float(rng.uniform(0.4, 0.9))
+    diameter = float(rng.uniform(0.045, 0.08))
+    cond_d = float(rng.uniform(0.02, min(0.04, diameter * 0.75)))
+    axis = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    right = np.array([-axis[1], axis[0], 0.0])
+    conductors = [ConductorGeom(p, yaw, cond_d)]
+    n_extra = int(rng.choice([0, 0, 1, 2, 3]))
+    for _ in range(n_extra):
+        off = float(rng.choice([-1, 1]) * rng.uniform(0.4, 4.0))
+        q = np.asarray(p) + off * right + np.array([0.0, 0.0, float(rng.uniform(-0.5, 0.5))])
+        conductors.append(ConductorGeom((float(q[0]), float(q[1]), float(q[2])), yaw, cond_d))
+    sleeves = (SleeveGeom(p, yaw, length, diameter),) if with_sleeve else ()
+    el = float(rng.uniform(math.radians(20), math.radians(85)))
+    az = float(rng.uniform(-math.pi, math.pi))
+    sun = (math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), -math.sin(el))
+    fog = math.inf if rng.random() < 0.6 else float(rng.uniform(15.0, 80.0))
+    grey = float(rng.uniform(140, 215))
+    return SceneSpec(sleeves, tuple(conductors), ground=str(rng.choice(GROUND_STYLES)), sun_dir_ned=sun,
+                     fog_visibility_m=fog, seed=int(rng.integers(0, 2**31 - 1)),
+                     sleeve_albedo_bgr=(grey, grey + 3, grey + 6))
+
+
+@dataclass(frozen=True)
+class SleeveTruth:
+    box: OrientedBox | None  # min-area rectangle of the visible silhouette; None if nothing visible
+    visible_fraction: float
+    mask_px: int
+    p_ned_m: Vec3
+    yaw_rad: float
+    length_m: float
+    diameter_m: float
+
+
+@dataclass(frozen=True, eq=False)
+class RenderResult:
+    frame: RGBDFrame
+    truth: tuple[SleeveTruth, ...]
+    true_depth_m: F32 = field(repr=False)  # noise-free Z (0 = sky), for tests and evaluation
+
+
+@dataclass
+class _Cyl:
+    c: F64
+    a: F64
+    r: float
+    half_len: float
+    albedo: F64
+    is_sleeve: bool
+
+
+class Renderer:
+    """Renders ``SceneSpec`` from camera poses. Construct once per scene (textures are built here)."""
+
+    def __init__(self, scene: SceneSpec, intrinsics: CameraIntrinsics | None = None, seed: int = 0,
+                 depth_model: DepthModel | None = None, effects: ImageEffects | None = None) -> None:
+        self.scene = scene
+        self.K = intrinsics or d455_intrinsics()
+        self.seed = seed
+        self.depth_model = depth_model or DepthModel()
+        self.effects = effects or ImageEffects()
+        self._texture = make_ground_texture(scene.ground, scene.seed)
+        w, h = self.K.width_px, self.K.height_px
+        self._xn = ((np.arange(w, dtype=np.float32) - self.K.cx_px) / self.K.fx_px).astype(np.float32)
+        self._yn = ((np.arange(h, dtype=np.float32) - self.K.cy_px) / self.K.fy_px).astype(np.float32)
+        sun = np.asarray(scene.sun_dir_ned, dtype=np.float64)
+        self._sun = sun / np.linalg.norm(sun)
+        # Noise banks: drawing ~1.6 M Gaussians per frame costs ~15 ms, so frames take shifted windows of
+        # banks drawn once (still deterministic per (seed, seq), and uncorrelated between nearby shifts).
+        bank_rng = np.random.default_rng([seed, 0x5EED])
+        self._pad = 64
+        self._color_bank = bank_rng.standard_normal((h + self._pad, w + self._pad, 3), dtype=np.float32)
+        self._depth_bank = bank_rng.standard_normal((h + self._pad, w + self._pad), dtype=np.float32)
+        self._cyls: list[_Cyl] = []
+        for s in scene.sleeves:
+            self._cyls.append(_Cyl(np.asarray(s.p_ned_m, float), np.asarray(s.axis_ned, float), s.diameter_m / 2,
+                                   s.length_m / 2, np.asarray(scene.sleeve_albedo_bgr, float), True))
+        for c in scene.conductors:
+            a = np.array([math.cos(c.yaw_rad), math.sin(c.yaw_rad), 0.0])
+            self._cyls.append(_Cyl(np.asarray(c.p_ned_m, float), a, c.diameter_m / 2, c.half_length_m,
+                                   np.asarray(scene.conductor_albedo_bgr, float), False))
+
+    # ------------------------------------------------------------------------------------------ geometry
+
+    def _project_bounds(self, cyl: _Cyl, R_cam_ned: F64, p_cam: F64) -> tuple[int, int, int, int] | None:
+        """Pixel bounds (u0, v0, u1, v1) of a cylinder's projection, unclipped; None if not in front."""
+        a = cyl.a
+        perp1 = np.cross(a, [0.0, 0.0, 1.0])
+        perp1 /= np.linalg.norm(perp1)
+        perp2 = np.cross(a, perp1)
+        pts = []
+        for sa in (-1, 1):
+            for s1 in (-1, 1):
+                for s2 in (-1, 1):
+                    pts.append(cyl.c + sa * cyl.half_len * a + cyl.r * (s1 * perp1 + s2 * perp2))
+        pc = (R_cam_ned @ (np.asarray(pts) - p_cam).T).T
+        z = pc[:, 2]
+        if np.all(z <= 0.05):
+            return None
+        if np.any(z <= 0.05):  # straddles the camera plane: bounds are the whole (extended) image
+            return (-self.K.width_px, -self.K.height_px, 2 * self.K.width_px, 2 * self.K.height_px)
+        u = self.K.fx_px * pc[:, 0] / z + self.K.cx_px
+        v = self.K.fy_px * pc[:, 1] / z + self.K.cy_px
+        lim_u, lim_v = 3 * self.K.width_px, 3 * self.K.height_px
+        return (int(max(math.floor(u.min()) - 1, -lim_u)), int(max(math.floor(v.min()) - 1, -lim_v)),
+                int(min(math.ceil(u.max()) + 2, lim_u)), int(min(math.ceil(v.max()) + 2, lim_v)))
+
+    def _cylinder_hits(self, cyl: _Cyl, R_ned_cam: F64, o: F64, u0: int, v0: int, u1: int, v1: int
+                       ) -> tuple[F32, F32]:
+        """Depth of the first hit (inf = miss) and the axial coordinate, over the pixel window."""
+        xn = ((np.arange(u0, u1, dtype=np.float32) - self.K.cx_px) / self.K.fx_px)[None, :]
+        yn = ((np.arange(v0, v1, dtype=np.float32) - self.K.cy_px) / self.K.fy_px)[:, None]
+        R = R_ned_cam.astype(np.float32)
+        a = cyl.a.astype(np.float32)
+        w = (o - cyl.c)
+        wa = float(w @ cyl.a)
+        w_perp = (w - wa * cyl.a).astype(np.float32)
+        # ray direction components in NED; d = R @ (xn, yn, 1)
+        ra = a @ R  # d.a = ra0*xn + ra1*yn + ra2
+        rw = w_perp @ R
+        da = ra[0] * xn + ra[1] * yn + ra[2]
+        dw = rw[0] * xn + rw[1] * yn + rw[2]
+        dd = xn * xn + yn * yn + 1.0  # |d|^2 (R orthonormal)
+        A = dd - da * da
+        B = 2.0 * dw
+        C = float(w_perp @ w_perp) - cyl.r * cyl.r
+        disc = B * B - 4.0 * A * C
+        hit = (disc >= 0) & (A > 1e-12)
+        sq = np.sqrt(np.where(hit, disc, 0.0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (-B - sq) / (2.0 * A)
+            if C < 0:  # camera inside the cylinder's infinite extension: take the far root
+                t = (-B + sq) / (2.0 * A)
+        s = wa + t * da
+        hit &= (t > 1e-3) & (np.abs(s) <= cyl.half_len)
+        depth = np.where(hit, t, np.inf).astype(np.float32)
+        return depth, s.astype(np.float32)
+
+    # ------------------------------------------------------------------------------------------- render
+
+    def render(self, R_ned_cam: F64, p_ned_cam_m: F64 | Vec3, t_ns: int = 0, seq: int = 0,
+               effects: ImageEffects | None = None) -> RenderResult:
+        K = self.K
+        H, W = K.height_px, K.width_px
+        eff = effects or self.effects
+        dm = self.depth_model
+        rng = np.random.default_rng([self.seed, seq & 0xFFFFFFFF])
+        R = np.asarray(R_ned_cam, dtype=np.float64)
+        o = np.asarray(p_ned_cam_m, dtype=np.float64)
+        R_cam_ned = R.T
+        Rf = R.astype(np.float32)
+        xn = self._xn[None, :]
+        yn = self._yn[:, None]
+        dz = Rf[2, 0] * xn + Rf[2, 1] * yn + Rf[2, 2]
+
+        # ground plane
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tg = np.where(dz > 1e-6, (self.scene.ground_z_ned_m - o[2]) / dz, np.inf).astype(np.float32)
+        tg[tg <= 0] = np.inf
+        ground = np.isfinite(tg)
+        tgf = np.where(ground, tg, 0.0).astype(np.float32)
+        gx = o[0] + tgf * (Rf[0, 0] * xn + Rf[0, 1] * yn + Rf[0, 2])
+        gy = o[1] + tgf * (Rf[1, 0] * xn + Rf[1, 1] * yn + Rf[1, 2])
+        res = self.scene.texture_m_per_px
+        tex = cv2.remap(self._texture, (gy / res).astype(np.float32), (gx / res).astype(np.float32),
+                        interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        sun = self._sun
+        lam_g = max(0.0, float(-sun[2]))  # ground normal is up (-z)
+        color = tex.astype(np.float32) * (0.45 + 0.65 * lam_g)
+        sky = np.array([235.0, 205.0, 170.0], np.float32)
+        color[~ground] = sky
+        depth = tg.copy()
+        obj = np.full((H, W), -1, np.int16)
+        thin = np.zeros((H, W), bool)
+        spec_mask = np.zeros((H, W), bool)
+
+        truths_full: list[int] = []
+        view_regions: list[tuple[int, int, int, int, F32, F32] | None] = []
+        for idx, cyl in enumerate(self._cyls):
+            b = self._project_bounds(cyl, R_cam_ned, o)
+            if b is None:
+                truths_full.append(0)
+                view_regions.append(None)
+                continue
+            u0, v0, u1, v1 = b
+            if not cyl.is_sleeve:  # conductors only matter inside the image
+                u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, W), min(v1, H)
+                if u0 >= u1 or v0 >= v1:
+                    truths_full.append(0)
+                    view_regions.append(None)
+                    continue
+            dc, sc = self._cylinder_hits(cyl, R, o, u0, v0, u1, v1)
+            truths_full.append(int(np.isfinite(dc).sum()))
+            view_regions.append((u0, v0, u1, v1, dc, sc))
+            # paste the in-image part
+            iu0, iv0, iu1, iv1 = max(u0, 0), max(v0, 0), min(u1, W), min(v1, H)
+            if iu0 >= iu1 or iv0 >= iv1:
+                continue
+            sub = dc[iv0 - v0:iv1 - v0, iu0 - u0:iu1 - u0]
+            ssub = sc[iv0 - v0:iv1 - v0, iu0 - u0:iu1 - u0]
+            cur = depth[iv0:iv1, iu0:iu1]
+            front = sub < cur
+            if not front.any():
+                continue
+            cur[front] = sub[front]
+            obj[iv0:iv1, iu0:iu1][front] = idx
+            # shading, only on the pixels this cylinder won
+            fy, fx = np.nonzero(front)
+            zf = sub[fy, fx]
+            sf = ssub[fy, fx]
+            xs = self._xn[iu0 + fx]
+            ys = self._yn[iv0 + fy]
+            d_ned = np.stack([Rf[i, 0] * xs + Rf[i, 1] * ys + Rf[i, 2] for i in range(3)], axis=-1)
+            p = o.astype(np.float32) + zf[:, None] * d_ned
+            n = (p - cyl.c.astype(np.float32) - sf[:, None] * cyl.a.astype(np.float32)) / max(cyl.r, 1e-6)
+            sun32 = sun.astype(np.float32)
+            lam = np.clip(n @ sun32, 0.0, 1.0)
+            view = -d_ned / np.sqrt((d_ned * d_ned).sum(-1, keepdims=True))
+            hvec = view + sun32
+            hvec /= np.sqrt((hvec * hvec).sum(-1, keepdims=True)) + 1e-9
+            ndh = np.clip((n * hvec).sum(-1), 0.0, 1.0)
+            shininess, ks = (60.0, 1.2) if cyl.is_sleeve else (20.0, 0.4)
+            spec = ks * ndh**shininess
+            # sky reflection on the metal: normals facing up see the bright sky
+            env = np.clip(-n[:, 2], 0.0, 1.0) * (0.35 if cyl.is_sleeve else 0.1)
+            shade = (0.3 + 0.6 * lam + env)[:, None] * cyl.albedo.astype(np.float32) + 255.0 * spec[:, None]
+            gy_i, gx_i = iv0 + fy, iu0 + fx
+            color[gy_i, gx_i] = shade
+            # thin surfaces (projected diameter in pixels) and specular highlights lose depth
+            diam_px = (2 * cyl.r * K.fx_px) / np.maximum(zf, 1e-3)
+            thin[gy_i, gx_i] = diam_px < dm.thin_px
+            spec_mask[gy_i, gx_i] = spec > 0.6
+
+        # ground truth for the sleeves
+        truths = []
+        for idx, cyl in enumerate(self._cyls):
+            if not cyl.is_sleeve:
+                continue
+            sg = self.scene.sleeves[idx]
+            mask = (obj == idx).astype(np.uint8)
+            n_vis = int(mask.sum())
+            box = None
+            if n_vis > 0:
+                pts = cv2.findNonZero(mask)
+                rect = cv2.minAreaRect(pts)
+                (cx, cy), (rw, rh), ang = rect
+                # minAreaRect measures pixel centres; the silhouette covers whole pixels
+                rect = ((cx, cy), (rw + 1.0, rh + 1.0), ang)
+                box = OrientedBox.from_min_area_rect(rect)
+            full = truths_full[idx]
+            frac = float(min(1.0, n_vis / full)) if full > 0 else 0.0
+            truths.append(SleeveTruth(box, frac, n_vis, sg.p_ned_m, sg.yaw_rad, sg.length_m, sg.diameter_m))
+
+        true_depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+
+        # fog
+        if math.isfinite(self.scene.fog_visibility_m):
+            dist = np.where(np.isfinite(depth), depth, 1e6) * np.sqrt(xn * xn + yn * yn + 1.0)
+            keep = np.exp(-3.0 * dist / self.scene.fog_visibility_m)[..., None]
+            fog_col = np.array([200.0, 200.0, 200.0], np.float32)
+            color = color * keep + fog_col * (1.0 - keep)
+
+        # image effects
+        color *= eff.exposure_gain
+        if eff.blur_sigma_px > 0.05:
+            color = cv2.GaussianBlur(color, (0, 0), eff.blur_sigma_px)
+        if eff.color_noise_sigma > 0:
+            oy, ox = (int(v) for v in rng.integers(0, self._pad, 2))
+            color += self._color_bank[oy:oy + H, ox:ox + W] * eff.color_noise_sigma
+        color_u8 = np.clip(color, 0, 255).astype(np.uint8)
+
+        # depth error model
+        z = true_depth
+        sigma = dm.noise_k_per_m * z * z
+        oy, ox = (int(v) for v in rng.integers(0, self._pad, 2))
+        white = self._depth_bank[oy:oy + H, ox:ox + W]
+        coarse = rng.standard_normal((H // 24 + 2, W // 24 + 2)).astype(np.float32)
+        smooth = cv2.resize(coarse, (W, H), interpolation=cv2.INTER_LINEAR)
+        smooth /= max(float(smooth.std()), 1e-6)
+        cf = dm.correlated_fraction
+        noisy = z + sigma * (math.sqrt(1 - cf) * white + math.sqrt(cf) * smooth)
+        u = rng.random((H, W), dtype=np.float32)
+        drop = (z < dm.min_depth_m) | (z > dm.max_depth_m) | (z <= 0)
+        drop |= thin & (u < dm.thin_dropout)
+        drop |= spec_mask & (u < dm.specular_dropout)
+        # depth edges (stereo occlusion / matching failure)
+        zz = np.where(z > 0, z, 100.0)
+        gxe = np.abs(np.diff(zz, axis=1, prepend=zz[:, :1]))
+        gye = np.abs(np.diff(zz, axis=0, prepend=zz[:1, :]))
+        edge = (np.maximum(gxe, gye) > 0.05 * zz)
+        drop |= edge & (u < dm.edge_dropout)
+        drop |= rng.random((H, W), dtype=np.float32) < dm.speckle_dropout
+        depth_out = np.where(drop, 0.0, noisy).astype(np.float32)
+        np.maximum(depth_out, 0.0, out=depth_out)
+
+        frame = RGBDFrame(color_u8, depth_out, K, int(t_ns), int(seq))
+        return RenderResult(frame, tuple(truths), true_depth)
