@@ -1,0 +1,72 @@
+"""sd_notify without libsystemd: READY=1, WATCHDOG=1, STATUS=..., STOPPING=1 on $NOTIFY_SOCKET.
+
+When the daemon does not run under systemd (no NOTIFY_SOCKET), every call is a no-op.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+
+__all__ = ["Notifier", "watchdog_interval_s"]
+
+log = logging.getLogger(__name__)
+
+
+class Notifier:
+    def __init__(self, address: str | None = None) -> None:
+        addr = address if address is not None else os.environ.get("NOTIFY_SOCKET")
+        self._sock: socket.socket | None = None
+        self._addr: str | bytes | None = None
+        if addr:
+            if addr.startswith("@"):  # abstract namespace
+                self._addr = "\0" + addr[1:]
+            else:
+                self._addr = addr
+            self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+
+    @property
+    def enabled(self) -> bool:
+        return self._sock is not None
+
+    def notify(self, *fields: str) -> bool:
+        if self._sock is None or self._addr is None:
+            return False
+        try:
+            self._sock.sendto("\n".join(fields).encode(), self._addr)  # type: ignore[arg-type]
+            return True
+        except OSError as err:
+            log.warning("sd_notify failed: %s", err)
+            return False
+
+    def ready(self, status: str = "") -> bool:
+        return self.notify("READY=1", *( [f"STATUS={status}"] if status else []))
+
+    def watchdog(self) -> bool:
+        return self.notify("WATCHDOG=1")
+
+    def status(self, text: str) -> bool:
+        return self.notify(f"STATUS={text}")
+
+    def stopping(self) -> bool:
+        return self.notify("STOPPING=1")
+
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+
+def watchdog_interval_s() -> float | None:
+    """Half of systemd's WatchdogSec (from $WATCHDOG_USEC), or None when no watchdog is configured."""
+    usec = os.environ.get("WATCHDOG_USEC")
+    if not usec:
+        return None
+    pid = os.environ.get("WATCHDOG_PID")
+    if pid and pid != str(os.getpid()):
+        return None
+    try:
+        return max(0.05, int(usec) / 2e6)
+    except ValueError:
+        return None

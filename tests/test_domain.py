@@ -1,0 +1,87 @@
+"""Domain values: the OrientedBox convention, minAreaRect normalisation, geometry helpers."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from companion.domain import OrientedBox, normalize_angle_half_pi
+from companion.geometry import (
+    R_BODY_CAM_DOWN,
+    quat_from_euler,
+    quat_from_matrix,
+    quat_slerp,
+    quat_to_matrix,
+    wrap_half_pi,
+    yaw_from_quat,
+)
+
+
+@given(st.floats(-100, 100, allow_nan=False))
+def test_normalised_angle_is_in_half_open_range_and_equivalent(a):
+    n = normalize_angle_half_pi(a)
+    assert -math.pi / 2 <= n < math.pi / 2
+    assert abs(math.sin(2 * (n - a))) < 1e-6  # same undirected line
+
+
+@pytest.mark.parametrize("angle_deg", [-89.0, -45.0, -10.0, 0.0, 10.0, 45.0, 80.0, 90.0, 135.0])
+def test_min_area_rect_of_a_drawn_box_gives_the_box_back(angle_deg):
+    """Whatever angle range this OpenCV release uses, the normalised box is the one drawn."""
+    truth = OrientedBox(200.0, 150.0, 120.0, 20.0, normalize_angle_half_pi(math.radians(angle_deg)))
+    pts = truth.corners_px().astype(np.float32)
+    got = OrientedBox.from_min_area_rect(cv2.minAreaRect(pts))
+    assert got.cx_px == pytest.approx(200.0, abs=1e-3) and got.cy_px == pytest.approx(150.0, abs=1e-3)
+    assert got.length_px == pytest.approx(120.0, abs=1e-3) and got.width_px == pytest.approx(20.0, abs=1e-3)
+    assert abs(normalize_angle_half_pi(got.angle_rad - truth.angle_rad)) < 1e-4
+
+
+@pytest.mark.parametrize(
+    "rect",
+    [((10.0, 20.0), (30.0, 5.0), -30.0),  # OpenCV < 4.5 style, angle in [-90, 0)
+     ((10.0, 20.0), (5.0, 30.0), 60.0)],  # OpenCV >= 4.5 style, same rectangle, angle in (0, 90]
+)
+def test_both_min_area_rect_angle_conventions_give_the_same_box(rect):
+    b = OrientedBox.from_min_area_rect(rect)
+    assert b.length_px == 30.0 and b.width_px == 5.0
+    assert b.angle_rad == pytest.approx(math.radians(-30.0))
+
+
+def test_from_sides_swaps_so_length_is_the_long_side():
+    b = OrientedBox.from_sides(0, 0, 4.0, 10.0, 0.0)
+    assert (b.length_px, b.width_px) == (10.0, 4.0)
+    assert b.angle_rad == pytest.approx(-math.pi / 2)
+
+
+@given(st.floats(-3, 3), st.floats(-1.4, 1.4), st.floats(-3.1, 3.1))
+def test_quaternion_matrix_round_trip_and_yaw(roll, pitch, yaw):
+    q = quat_from_euler(roll, pitch, yaw)
+    R = quat_to_matrix(q)
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-9)
+    q2 = quat_from_matrix(R)
+    assert np.allclose(quat_to_matrix(q2), R, atol=1e-9)
+    assert abs(math.sin(yaw_from_quat(q) - yaw)) < 1e-9 or abs(pitch) > 1.39
+
+
+def test_slerp_end_points_and_midpoint():
+    q0 = quat_from_euler(0, 0, 0.0)
+    q1 = quat_from_euler(0, 0, 1.0)
+    assert np.allclose(quat_slerp(q0, q1, 0.0), q0)
+    assert np.allclose(quat_slerp(q0, q1, 1.0), q1)
+    assert yaw_from_quat(quat_slerp(q0, q1, 0.5)) == pytest.approx(0.5)
+
+
+def test_default_camera_mount_looks_down_with_image_top_toward_the_nose():
+    # camera z (optical axis) is body z (down); image up (-y_cam) is body +x (nose)
+    assert np.allclose(R_BODY_CAM_DOWN @ [0, 0, 1], [0, 0, 1])
+    assert np.allclose(R_BODY_CAM_DOWN @ [0, -1, 0], [1, 0, 0])
+    assert np.allclose(R_BODY_CAM_DOWN @ [1, 0, 0], [0, 1, 0])
+
+
+def test_wrap_half_pi():
+    assert wrap_half_pi(math.pi / 2) == pytest.approx(-math.pi / 2)
+    assert wrap_half_pi(math.pi) == pytest.approx(0.0, abs=1e-12)

@@ -1,0 +1,77 @@
+"""Clock, latest-wins mailbox and sd_notify, with real sockets."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+from pathlib import Path
+
+import pytest
+
+from companion.clock import ManualClock
+from companion.mailbox import Mailbox
+from companion.systemd import Notifier
+
+
+def test_manual_clock_refuses_to_go_backwards():
+    c = ManualClock(10)
+    c.advance_s(0.5)
+    assert c.now_ns() == 500_000_010
+    with pytest.raises(ValueError):
+        c.set_ns(5)
+
+
+def test_mailbox_keeps_only_the_newest_item_and_counts_drops():
+    async def go() -> tuple[int, int, int]:
+        box: Mailbox[int] = Mailbox()
+        for i in range(5):
+            box.put(i)
+        got = await box.get()
+        box.put(9)
+        got2 = await box.get()
+        return got, got2, box.dropped
+
+    assert asyncio.run(go()) == (4, 9, 4)
+
+
+def test_mailbox_get_waits_and_close_ends_it():
+    async def go() -> list[object]:
+        box: Mailbox[str] = Mailbox()
+        out: list[object] = []
+
+        async def reader() -> None:
+            try:
+                while True:
+                    out.append(await box.get())
+            except EOFError:
+                out.append("eof")
+
+        task = asyncio.create_task(reader())
+        await asyncio.sleep(0.01)
+        box.put("a")
+        await asyncio.sleep(0.01)
+        box.close()
+        await task
+        return out
+
+    assert asyncio.run(go()) == ["a", "eof"]
+
+
+def test_notifier_sends_datagrams_to_notify_socket(tmp_path: Path):
+    path = str(tmp_path / "notify.sock")
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    srv.bind(path)
+    srv.settimeout(1.0)
+    n = Notifier(path)
+    assert n.ready("camera, model and link up")
+    assert srv.recv(1024) == b"READY=1\nSTATUS=camera, model and link up"
+    assert n.watchdog()
+    assert srv.recv(1024) == b"WATCHDOG=1"
+    n.close()
+    srv.close()
+
+
+def test_notifier_without_socket_is_a_no_op(monkeypatch):
+    monkeypatch.delenv("NOTIFY_SOCKET", raising=False)
+    n = Notifier()
+    assert not n.enabled and not n.ready()
