@@ -161,3 +161,19 @@ def test_frame_has_d455_like_geometry():
     assert f.color_bgr.shape == (480, 848, 3) and f.depth_m.dtype == np.float32
     assert (f.t_ns, f.seq) == (123, 9)
     assert not f.depth_m.flags.writeable
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 30.0, 89.0, 135.0])
+@pytest.mark.parametrize("tilt_rad", [0.0, 0.4, 0.8])
+def test_tiled_conductor_casting_equals_casting_every_pixel(yaw_deg, tilt_rad):
+    scene = _scene(math.radians(yaw_deg))
+    r = Renderer(scene, seed=0)
+    cyl = next(c for c in r._cyls if not c.is_sleeve)
+    R, pc = camera_pose_ned((SLEEVE_P[0] + 0.5, SLEEVE_P[1] - 0.7, SLEEVE_P[2] - 2.5),
+                            quat_from_euler(0.1, tilt_rad, 0.3), R_BODY_CAM_DOWN, (0, 0, 0))
+    W, H = r.K.width_px, r.K.height_px
+    full, _ = r._cylinder_hits(cyl, R, pc, 0, 0, W, H)
+    tiled, _ = r._long_cylinder_hits(cyl, R, pc, 0, 0, W, H)
+    assert np.isfinite(full).sum() > 0
+    assert np.array_equal(np.isfinite(full), np.isfinite(tiled))
+    assert np.allclose(full[np.isfinite(full)], tiled[np.isfinite(tiled)])

@@ -262,6 +262,59 @@ class Renderer:
         depth = np.where(hit, t, np.inf).astype(np.float32)
         return depth, s.astype(np.float32)
 
+    def _long_cylinder_hits(self, cyl: _Cyl, R_ned_cam: F64, o: F64, u0: int, v0: int, u1: int, v1: int
+                            ) -> tuple[F32, F32]:
+        """``_cylinder_hits`` for a long conductor, cast only in the tiles its projected band crosses.
+
+        A conductor crossing the image covers a few percent of it; casting every pixel of its bounding box
+        would dominate the frame time. The axis is sampled, projected, and each tile of a 16 x 12 grid is
+        cast only if a projected axis segment passes within the band's half-width (plus the tile's
+        half-diagonal) of its centre. Exactness is kept: a tile that is skipped cannot contain a hit.
+        """
+        depth = np.full((v1 - v0, u1 - u0), np.inf, np.float32)
+        axial = np.zeros((v1 - v0, u1 - u0), np.float32)
+        s = np.linspace(-cyl.half_len, cyl.half_len, 400)
+        pts = cyl.c[None, :] + s[:, None] * cyl.a[None, :]
+        pc = (R_ned_cam.T @ (pts - o).T).T
+        z = pc[:, 2]
+        near = 0.05
+        # clip each consecutive segment to z > near
+        p0, p1 = pc[:-1], pc[1:]
+        z0, z1 = p0[:, 2], p1[:, 2]
+        keep = (z0 > near) | (z1 > near)
+        if not keep.any():
+            return depth, axial
+        p0, p1, z0, z1 = p0[keep], p1[keep], z0[keep], z1[keep]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tcut = np.clip((near - z0) / (z1 - z0), 0.0, 1.0)
+        cross = p0 + tcut[:, None] * (p1 - p0)  # where the segment crosses the near plane
+        p0 = np.where((z0 <= near)[:, None], cross, p0)
+        p1 = np.where((z1 <= near)[:, None], cross, p1)
+        K = self.K
+        a_uv = np.stack([K.fx_px * p0[:, 0] / p0[:, 2] + K.cx_px, K.fy_px * p0[:, 1] / p0[:, 2] + K.cy_px], 1)
+        b_uv = np.stack([K.fx_px * p1[:, 0] / p1[:, 2] + K.cx_px, K.fy_px * p1[:, 1] / p1[:, 2] + K.cy_px], 1)
+        band = K.fx_px * cyl.r / np.minimum(p0[:, 2], p1[:, 2]) * 1.5 + 2.0
+        del z
+        nu, nv = 16, 12
+        ue = np.linspace(u0, u1, nu + 1).round().astype(int)
+        ve = np.linspace(v0, v1, nv + 1).round().astype(int)
+        cu = (ue[:-1] + ue[1:]) / 2.0
+        cv = (ve[:-1] + ve[1:]) / 2.0
+        half_diag = 0.5 * np.hypot(np.diff(ue).max(), np.diff(ve).max())
+        C = np.stack(np.meshgrid(cu, cv), -1).reshape(-1, 2)  # (T, 2)
+        ab = b_uv - a_uv
+        L2 = np.maximum((ab * ab).sum(1), 1e-12)
+        t = np.clip(((C[:, None, :] - a_uv[None]) * ab[None]).sum(-1) / L2[None], 0.0, 1.0)
+        closest = a_uv[None] + t[..., None] * ab[None]
+        dist = np.sqrt(((C[:, None, :] - closest) ** 2).sum(-1)) - band[None]
+        need = (dist.min(1) <= half_diag).reshape(nv, nu)
+        for j, i in zip(*np.nonzero(need), strict=True):
+            tu0, tu1, tv0, tv1 = ue[i], ue[i + 1], ve[j], ve[j + 1]
+            d, sx = self._cylinder_hits(cyl, R_ned_cam, o, int(tu0), int(tv0), int(tu1), int(tv1))
+            depth[tv0 - v0:tv1 - v0, tu0 - u0:tu1 - u0] = d
+            axial[tv0 - v0:tv1 - v0, tu0 - u0:tu1 - u0] = sx
+        return depth, axial
+
     # ------------------------------------------------------------------------------------------- render
 
     def render(self, R_ned_cam: F64, p_ned_cam_m: F64 | Vec3, t_ns: int = 0, seq: int = 0,
@@ -281,18 +334,19 @@ class Renderer:
 
         # ground plane
         with np.errstate(divide="ignore", invalid="ignore"):
-            tg = np.where(dz > 1e-6, (self.scene.ground_z_ned_m - o[2]) / dz, np.inf).astype(np.float32)
+            tg = np.where(dz > 1e-6, np.float32(self.scene.ground_z_ned_m - o[2]) / dz,
+                          np.float32(np.inf)).astype(np.float32, copy=False)
         tg[tg <= 0] = np.inf
         ground = np.isfinite(tg)
         tgf = np.where(ground, tg, 0.0).astype(np.float32)
-        gx = o[0] + tgf * (Rf[0, 0] * xn + Rf[0, 1] * yn + Rf[0, 2])
-        gy = o[1] + tgf * (Rf[1, 0] * xn + Rf[1, 1] * yn + Rf[1, 2])
-        res = self.scene.texture_m_per_px
-        tex = cv2.remap(self._texture, (gy / res).astype(np.float32), (gx / res).astype(np.float32),
+        inv_res = np.float32(1.0 / self.scene.texture_m_per_px)
+        gx = (np.float32(o[0]) + tgf * (Rf[0, 0] * xn + Rf[0, 1] * yn + Rf[0, 2])) * inv_res
+        gy = (np.float32(o[1]) + tgf * (Rf[1, 0] * xn + Rf[1, 1] * yn + Rf[1, 2])) * inv_res
+        tex = cv2.remap(self._texture, gy, gx,
                         interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
         sun = self._sun
         lam_g = max(0.0, float(-sun[2]))  # ground normal is up (-z)
-        color = tex.astype(np.float32) * (0.45 + 0.65 * lam_g)
+        color = tex.astype(np.float32) * np.float32(0.45 + 0.65 * lam_g)
         sky = np.array([235.0, 205.0, 170.0], np.float32)
         color[~ground] = sky
         depth = tg.copy()
@@ -315,7 +369,10 @@ class Renderer:
                     truths_full.append(0)
                     view_regions.append(None)
                     continue
-            dc, sc = self._cylinder_hits(cyl, R, o, u0, v0, u1, v1)
+            if cyl.is_sleeve:
+                dc, sc = self._cylinder_hits(cyl, R, o, u0, v0, u1, v1)
+            else:
+                dc, sc = self._long_cylinder_hits(cyl, R, o, u0, v0, u1, v1)
             truths_full.append(int(np.isfinite(dc).sum()))
             view_regions.append((u0, v0, u1, v1, dc, sc))
             # paste the in-image part
