@@ -164,7 +164,7 @@ def test_frame_has_d455_like_geometry():
 
 
 @pytest.mark.parametrize("yaw_deg", [0.0, 30.0, 89.0, 135.0])
-@pytest.mark.parametrize("tilt_rad", [0.0, 0.4, 0.8])
+@pytest.mark.parametrize("tilt_rad", [0.0, 0.4, -0.4])
 def test_tiled_conductor_casting_equals_casting_every_pixel(yaw_deg, tilt_rad):
     scene = _scene(math.radians(yaw_deg))
     r = Renderer(scene, seed=0)
