@@ -62,6 +62,8 @@ class Run:
     ground: str = "farmland"
     camera_tilt_deg: float = 0.0  # extra pitch of the camera mount (forward tilt), for harder scenarios
     position_noise_m: float = 0.0
+    camera_stall_after_s: float | None = None  # fault injection: the synthetic camera stops delivering frames
+    camera_stall_duration_s: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -72,7 +74,7 @@ class Scenario:
 
 _KEYS = {
     "run": {"name", "sleeve", "conductor", "start", "wind", "seed", "timeout_s", "ground", "camera_tilt_deg",
-            "position_noise_m"},
+            "position_noise_m", "camera_stall_after_s", "camera_stall_duration_s"},
     "sleeve": {"position_ned_m", "yaw_deg", "length_m", "diameter_m"},
     "conductor": {"diameter_m", "extra_offsets_m"},
     "start": {"position_ned_m", "yaw_deg"},
@@ -146,7 +148,10 @@ def _run(d: Any, where: str, index: int) -> Run:
     return Run(name, sleeve, start, conductor, wind, seed,
                _num(d.get("timeout_s", 90.0), f"{where}.timeout_s", 1, 3600), ground,
                _num(d.get("camera_tilt_deg", 0.0), f"{where}.camera_tilt_deg", -45, 45),
-               _num(d.get("position_noise_m", 0.0), f"{where}.position_noise_m", 0, 1))
+               _num(d.get("position_noise_m", 0.0), f"{where}.position_noise_m", 0, 1),
+               None if d.get("camera_stall_after_s") is None
+               else _num(d["camera_stall_after_s"], f"{where}.camera_stall_after_s", 0, 3600),
+               _num(d.get("camera_stall_duration_s", 5.0), f"{where}.camera_stall_duration_s", 0, 3600))
 
 
 def parse_scenario(data: Any, name: str, where: str) -> Scenario:

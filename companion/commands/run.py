@@ -1,0 +1,117 @@
+"""``companion run [--config FILE] [--record OUT.mcap]``: the onboard daemon (systemd Type=notify)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import math
+import signal
+from pathlib import Path
+from typing import Any
+
+from companion.config import DEFAULT_CONFIG_PATH, Config, load_config
+
+log = logging.getLogger("companion.run")
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("run", help="run the onboard daemon")
+    p.add_argument("--config", default=None,
+                   help=f"configuration file (default: {DEFAULT_CONFIG_PATH} if it exists, else built-in)")
+    p.add_argument("--record", default=None, metavar="OUT.mcap", help="record the flight to an MCAP file")
+    p.set_defaults(func=_run)
+
+
+def resolve_config(path: str | None) -> Config:
+    if path is not None:
+        return load_config(path)
+    if DEFAULT_CONFIG_PATH.exists():
+        return load_config(DEFAULT_CONFIG_PATH)
+    log.info("no %s: using the built-in defaults", DEFAULT_CONFIG_PATH)
+    return Config()
+
+
+def _run(args: argparse.Namespace) -> int:
+    cfg = resolve_config(args.config)
+    if args.log_level is None:
+        logging.getLogger().setLevel(getattr(logging, cfg.log_level.upper()))
+    return asyncio.run(run_daemon(cfg, args.record))
+
+
+def make_source_factory(cfg: Config, link: Any) -> Any:
+    """The camera source per ``camera.source``; the synthetic camera renders its scenario's scene from the pose
+    the vehicle reports over MAVLink (the scenario's start pose until one arrives)."""
+    from companion.camera.base import open_source
+
+    if cfg.camera.source != "synthetic":
+        return lambda: open_source(cfg.camera)
+
+    from companion.camera.synthetic import SyntheticSource, intrinsics_from_config
+    from companion.sim.camera_faults import StallingSource
+    from companion.sim.render import Renderer, SceneSpec
+    from companion.sim.scenario import load_scenario
+
+    run = load_scenario(cfg.camera.scenario).runs[0]
+    renderer = Renderer(SceneSpec.from_run(run), intrinsics=intrinsics_from_config(cfg.camera), seed=run.seed)
+    start_p = run.start.position_ned_m
+    from companion.geometry import quat_from_euler
+
+    start_q = quat_from_euler(0.0, 0.0, math.radians(run.start.yaw_deg))
+
+    def pose() -> Any:
+        v = link.vehicle_state_latest()
+        return (start_p, start_q) if v is None else (v.p_ned_m, v.q_ned_frd)
+
+    def factory() -> Any:
+        src = SyntheticSource.from_config(cfg.camera, pose_provider=pose, renderer=renderer)
+        if run.camera_stall_after_s is not None:
+            return StallingSource(src, run.camera_stall_after_s, run.camera_stall_duration_s)
+        return src
+
+    return factory
+
+
+async def run_daemon(cfg: Config, record: str | None) -> int:
+    from companion.daemon import Daemon
+    from companion.infer.detector import Detector
+    from companion.mavlink.link import MavLink
+    from companion.pipeline import Perception
+    from companion.recorder import FlightRecorder
+    from companion.systemd import Notifier
+
+    notifier = Notifier()
+    detector = Detector(cfg.detector.model, cfg.detector)  # ModelError: one line, exit 2
+    link = MavLink(cfg.mavlink)
+    recorder = FlightRecorder(record, cfg) if record else None
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    status = 1
+    try:
+        async with link:
+            daemon = Daemon(cfg, source_factory=make_source_factory(cfg, link), link=link,
+                            perception=Perception(cfg, detector), notifier=notifier, recorder=recorder)
+
+            async def announce_ready() -> None:
+                await daemon.ready.wait()  # camera delivering, model loaded, link open
+                for _ in range(100):  # up to 10 s for the autopilot's heartbeat
+                    if link.autopilot_status() is not None:
+                        break
+                    await asyncio.sleep(0.1)
+                ap = "autopilot seen" if link.autopilot_status() is not None else "no autopilot heartbeat yet"
+                notifier.ready(f"ready ({ap}); approach IDLE")
+                log.info("ready: camera %s, model loaded, link %s (%s)", cfg.camera.source, cfg.mavlink.url, ap)
+
+            async with asyncio.TaskGroup() as tg:
+                ready_task = tg.create_task(announce_ready())
+                status = await daemon.run(stop)
+                ready_task.cancel()
+    finally:
+        if recorder is not None:
+            path = recorder.close()
+            log.info("recording written to %s", Path(path))
+        notifier.close()
+    log.info("stopped")
+    return status

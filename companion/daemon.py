@@ -1,0 +1,330 @@
+"""The daemon: camera -> perception (worker thread) -> tracker -> guidance tick -> MAVLink, as asyncio tasks.
+
+Tasks (one ``asyncio.TaskGroup`` owns them all):
+- camera: reads the frame source into a one-slot latest-wins mailbox; on a fault (unplug, frame timeout,
+  end of a recording) it logs, backs off and reconnects; the daemon stays up;
+- perception: takes the newest frame, runs detection + refinement + tracking in a worker thread
+  (``asyncio.to_thread``), publishes the estimate;
+- guidance: a fixed-rate tick (``guidance.rate_hz``) running the pure ``guidance_step`` and streaming its
+  setpoint; it never awaits perception or the camera, so neither can stall the stream;
+- watchdog: sd_notify WATCHDOG=1 only while the guidance tick and the camera are alive, STATUS= the state.
+
+A crash in the camera or perception task is logged and restarted; meanwhile frames go stale and guidance
+holds, then aborts. A crash in the guidance tick itself stops streaming and asks PX4 to hold (AUTO_LOITER),
+then the daemon exits non-zero (systemd restarts it). SIGTERM: abort the approach (hold mode), stop
+streaming, flush the recording.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from companion.camera.base import BaseSource
+from companion.config import Config
+from companion.domain import ApproachState, RGBDFrame, Setpoint
+from companion.errors import CameraError, CompanionError, FrameTimeoutError
+from companion.guidance import Guidance, GuidanceInputs, OperatorCommand, TickInputs, entry_refusal
+from companion.mailbox import Mailbox
+from companion.mavlink.commands import ApproachCommand
+from companion.mavlink.link import MavLink
+from companion.mavlink.px4 import MainMode, MavResult, MavSeverity
+from companion.pipeline import Perception, PerceptionResult
+from companion.recorder import TOPIC_PERCEPTION, TOPIC_SETPOINT, TOPIC_STATE, TOPIC_TICK, FlightRecorder
+from companion.systemd import Notifier
+
+__all__ = ["Daemon", "DaemonStats"]
+
+log = logging.getLogger("companion.daemon")
+
+AUTO_LOITER_SUB_MODE = 3
+
+
+@dataclass
+class DaemonStats:
+    """Counters and timings for benchmarks and the closed-loop report (mutated only by the daemon)."""
+
+    frames: int = 0
+    frames_processed: int = 0
+    frames_dropped: int = 0
+    detections: int = 0
+    observations: int = 0
+    ticks: int = 0
+    setpoints: int = 0
+    camera_restarts: int = 0
+    task_crashes: int = 0
+    infer_ms: list[float] = field(default_factory=list)
+    tick_times_s: list[float] = field(default_factory=list)  # event-loop time of each setpoint sent
+    frame_to_setpoint_ms: list[float] = field(default_factory=list)  # frame capture -> first setpoint after it
+    states: list[tuple[int, str, str]] = field(default_factory=list)  # (t_ns, state, reason)
+
+    def keep_last(self, n: int = 20000) -> None:
+        for name in ("infer_ms", "tick_times_s", "frame_to_setpoint_ms"):
+            v = getattr(self, name)
+            if len(v) > n:
+                del v[: len(v) - n]
+
+
+class Daemon:
+    def __init__(self, cfg: Config, *, source_factory: Callable[[], BaseSource], link: MavLink,
+                 perception: Perception, clock: Callable[[], int] = time.monotonic_ns,
+                 notifier: Notifier | None = None, recorder: FlightRecorder | None = None) -> None:
+        self.cfg = cfg
+        self.source_factory = source_factory
+        self.link = link
+        self.perception = perception
+        self.clock = clock
+        self.notifier = notifier or Notifier(address="")
+        self.recorder = recorder
+        self.guidance = Guidance(cfg.guidance)
+        self.stats = DaemonStats()
+        self._mailbox: Mailbox[RGBDFrame] = Mailbox()
+        self._t_last_frame_ns: int | None = None
+        self._last_result: PerceptionResult | None = None
+        self._pending: OperatorCommand = OperatorCommand.NONE
+        self._offboard_denied = False
+        self._last_tick_wall = 0.0
+        self._last_camera_wall = 0.0
+        self._awaiting_setpoint_for: int | None = None  # frame t_ns whose result has not reached a setpoint
+        self._tg: asyncio.TaskGroup | None = None
+        self.ready = asyncio.Event()
+        self.last_setpoint: Setpoint | None = None
+
+    # ------------------------------------------------------------------------------------------ public
+
+    @property
+    def state(self) -> ApproachState:
+        return self.guidance.state
+
+    async def run(self, stop: asyncio.Event) -> int:
+        """Run until ``stop`` is set. Returns the exit status (0 clean stop, 1 guidance crash)."""
+        self.link.set_command_handler(self._on_command)
+        status = 0
+        async with asyncio.TaskGroup() as tg:
+            self._tg = tg
+            workers = [tg.create_task(self._supervise("camera", self._camera_loop)),
+                       tg.create_task(self._supervise("perception", self._perception_loop)),
+                       tg.create_task(self._watchdog_loop())]
+            try:
+                await self._guidance_loop(stop)
+            except Exception:
+                log.exception("guidance tick crashed: stopping the setpoint stream and asking PX4 to hold")
+                self.stats.task_crashes += 1
+                status = 1
+            await self._shutdown()
+            for t in workers:
+                t.cancel()
+        return status
+
+    # ------------------------------------------------------------------------------------------ tasks
+
+    async def _supervise(self, name: str, body: Callable[[], Awaitable[None]]) -> None:
+        backoff_s = 0.2
+        while True:
+            try:
+                await body()
+                backoff_s = 0.2
+            except asyncio.CancelledError:
+                raise
+            except CompanionError as err:
+                log.warning("%s: %s (retrying in %.1f s)", name, err, backoff_s)
+            except Exception:
+                self.stats.task_crashes += 1
+                log.exception("%s task crashed (restarting in %.1f s); guidance holds on stale data",
+                              name, backoff_s)
+            if name == "camera":
+                self.stats.camera_restarts += 1
+            await asyncio.sleep(backoff_s)
+            backoff_s = min(backoff_s * 2.0, 5.0)
+
+    async def _camera_loop(self) -> None:
+        src = self.source_factory()
+        timeout_s = self.cfg.camera.frame_timeout_s
+        async with src:
+            it = aiter(src)
+            while True:
+                try:
+                    async with asyncio.timeout(timeout_s):
+                        frame = await anext(it)
+                except TimeoutError:
+                    raise FrameTimeoutError(f"camera: no frame for {timeout_s:g} s") from None
+                except StopAsyncIteration:
+                    raise CameraError("camera: the source ended") from None
+                self._last_camera_wall = time.monotonic()
+                self.stats.frames += 1
+                self._t_last_frame_ns = frame.t_ns
+                self._mailbox.put(frame)
+                self.stats.frames_dropped = self._mailbox.dropped
+                if not self.ready.is_set():
+                    self.ready.set()
+
+    async def _perception_loop(self) -> None:
+        while True:
+            frame = await self._mailbox.get()
+            vehicle = self.link.vehicle_state_at(frame.t_ns)
+            res = await asyncio.to_thread(self.perception.process, frame, vehicle)
+            self._last_result = res
+            self._awaiting_setpoint_for = frame.t_ns
+            st = self.stats
+            st.frames_processed += 1
+            st.infer_ms.append(res.infer_ms)
+            st.detections += bool(res.boxes)
+            st.observations += res.observation is not None
+            st.keep_last()
+            if self.recorder is not None:
+                self.recorder.frame(frame)
+                self.recorder.json(TOPIC_PERCEPTION, "companion.Perception", res, frame.t_ns)
+
+    async def _guidance_loop(self, stop: asyncio.Event) -> None:
+        loop = asyncio.get_running_loop()
+        period_s = 1.0 / self.cfg.guidance.rate_hz
+        next_t = loop.time()
+        telemetry_every = max(1, round(self.cfg.guidance.rate_hz / 2))  # ~2 Hz
+        while not stop.is_set():
+            await self._tick(loop.time())
+            if self.stats.ticks % telemetry_every == 0:
+                await self._telemetry()
+            next_t += period_s
+            delay = next_t - loop.time()
+            if delay < -period_s:  # fell behind (suspended machine): re-anchor, never burst
+                next_t = loop.time()
+                delay = 0.0
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(max(0.0, delay)):
+                    await stop.wait()
+
+    async def _tick(self, loop_t: float) -> None:
+        now = self.clock()
+        cmd, self._pending = self._pending, OperatorCommand.NONE
+        res = self._last_result
+        inputs = TickInputs(command=cmd, autopilot=self.link.autopilot_status(now),
+                            vehicle=self.link.vehicle_state_latest(),
+                            estimate=res.estimate if res is not None else None,
+                            t_last_frame_ns=self._t_last_frame_ns, offboard_denied=self._offboard_denied)
+        self._offboard_denied = False
+        before = self.guidance.state
+        out = self.guidance.tick(inputs, now)
+        self._last_tick_wall = time.monotonic()
+        self.stats.ticks += 1
+        if out.transition.reason or out.state is not before:
+            self._on_transition(now, before, out.state, out.transition.reason)
+        for note in out.notes:
+            log.info("guidance: %s", note)
+        if out.setpoint is not None:
+            await self.link.send_setpoint(out.setpoint)
+            self.last_setpoint = out.setpoint
+            self.stats.setpoints += 1
+            self.stats.tick_times_s.append(loop_t)
+            if self._awaiting_setpoint_for is not None:
+                self.stats.frame_to_setpoint_ms.append((now - self._awaiting_setpoint_for) / 1e6)
+                self._awaiting_setpoint_for = None
+        if out.request_offboard:
+            self._spawn(self._request_offboard())
+        if self.recorder is not None:
+            self.recorder.json(TOPIC_TICK, "companion.Tick", {
+                "now_ns": now, "command": cmd.name, "autopilot": inputs.autopilot, "vehicle": inputs.vehicle,
+                "estimate_seq": res.seq if res is not None else None,
+                "t_last_frame_ns": inputs.t_last_frame_ns, "offboard_denied": inputs.offboard_denied}, now)
+            self.recorder.json(TOPIC_SETPOINT, "companion.Setpoint",
+                               {"state": out.state.name, "setpoint": out.setpoint}, now)
+
+    def _on_transition(self, now: int, before: ApproachState, after: ApproachState, reason: str) -> None:
+        text = f"{before.name} -> {after.name}" + (f": {reason}" if reason else "")
+        if after is before:
+            text = f"{after.name}: {reason}"
+        log.info("approach %s", text)
+        self.stats.states.append((now, after.name, reason))
+        self.link.set_approach_state(after)
+        self.notifier.status(f"approach {after.name}")
+        sev = MavSeverity.WARNING if after is ApproachState.ABORT else MavSeverity.INFO
+        self._spawn(self.link.send_statustext(f"companion: {text}"[:50], int(sev)))
+        if self.recorder is not None:
+            self.recorder.json(TOPIC_STATE, "companion.StateChange",
+                               {"from": before.name, "to": after.name, "reason": reason}, now)
+
+    async def _request_offboard(self) -> None:
+        ok = await self.link.request_offboard(timeout_s=1.0)
+        if not ok:
+            log.warning("PX4 refused or did not acknowledge OFFBOARD")
+            self._offboard_denied = True
+
+    async def _telemetry(self) -> None:
+        res = self._last_result
+        est = res.estimate if res is not None else None
+        if est is None:
+            return
+        for name, value in (("ss_n", est.p_ned_m[0]), ("ss_e", est.p_ned_m[1]), ("ss_d", est.p_ned_m[2]),
+                            ("ss_yaw", est.yaw_rad), ("ss_conf", float(est.confident))):
+            await self.link.send_named_float(name, float(value))
+
+    async def _watchdog_loop(self) -> None:
+        from companion.systemd import watchdog_interval_s
+
+        interval_s = watchdog_interval_s() or 1.0
+        while True:
+            await asyncio.sleep(interval_s)
+            now = time.monotonic()
+            alive = now - self._last_tick_wall < 1.0 and now - self._last_camera_wall < 10.0
+            if alive:
+                self.notifier.watchdog()
+            else:
+                log.warning("watchdog withheld: guidance tick %.1f s ago, camera %.1f s ago",
+                            now - self._last_tick_wall, now - self._last_camera_wall)
+
+    def _spawn(self, aw: Awaitable[Any]) -> None:
+        assert self._tg is not None
+
+        async def guarded() -> None:
+            try:
+                await aw
+            except asyncio.CancelledError:
+                raise
+            except Exception as err:  # a failed send must not tear down the task group
+                log.warning("send failed: %s", err)
+
+        self._tg.create_task(guarded())
+
+    # ---------------------------------------------------------------------------------------- commands
+
+    def _on_command(self, cmd: ApproachCommand) -> tuple[int, str | None]:
+        """Called by the link for each new arm/abort command; the answer becomes its COMMAND_ACK."""
+        if not cmd.arm:
+            self._pending = OperatorCommand.ABORT
+            log.info("abort command from system %d", cmd.source_system)
+            return int(MavResult.ACCEPTED), None
+        state = self.guidance.state
+        if state is not ApproachState.IDLE:
+            return int(MavResult.TEMPORARILY_REJECTED), f"approach already active ({state.name})"
+        now = self.clock()
+        refusal = entry_refusal(GuidanceInputs(t_state_entered_ns=now, autopilot=self.link.autopilot_status(now),
+                                               vehicle=self.link.vehicle_state_latest()), now, self.cfg.guidance)
+        if refusal is None and self._t_last_frame_ns is None:
+            refusal = "no camera frames"
+        if refusal is not None:
+            log.info("arm refused: %s", refusal)
+            return int(MavResult.DENIED), refusal
+        log.info("arm command from system %d accepted", cmd.source_system)
+        self._pending = OperatorCommand.ARM
+        return int(MavResult.ACCEPTED), None
+
+    # ---------------------------------------------------------------------------------------- shutdown
+
+    async def _shutdown(self) -> None:
+        """Stop streaming; if PX4 was following us, ask it to hold where it is."""
+        state = self.guidance.state
+        if state is not ApproachState.IDLE:
+            log.info("stopping: ending the approach (%s) and asking PX4 to hold", state.name)
+            self.link.set_approach_state(ApproachState.ABORT)
+            status = self.link.autopilot_status(self.clock())
+            if status is not None and status.offboard:
+                with contextlib.suppress(Exception):
+                    await self.link.request_mode(int(MainMode.AUTO), AUTO_LOITER_SUB_MODE, timeout_s=1.0)
+            with contextlib.suppress(Exception):
+                await self.link.send_statustext("companion: stopping, approach ended",
+                                                int(MavSeverity.WARNING))
+        self.notifier.stopping()
