@@ -110,6 +110,9 @@ class GuidanceConfig:
     max_speed_v_mps: float = _f(0.5, 0.05, 5.0)
     max_yaw_rate_dps: float = _f(30.0, 1.0, 360.0)
     offboard_warmup_s: float = _f(1.0, 0.1, 10.0, doc="stream this long before requesting OFFBOARD")
+    offboard_accept_timeout_s: float = _f(3.0, 0.5, 30.0, doc="give up if OFFBOARD is not entered this soon")
+    brake_mps2: float = _f(0.5, 0.05, 10.0, doc="planner deceleration near a waypoint")
+    brake_yaw_dps2: float = _f(90.0, 1.0, 1000.0, doc="planner yaw deceleration near a waypoint")
     identify_timeout_s: float = _f(20.0, 1.0, 600.0)
     position_tolerance_m: float = _f(0.05, 0.005, 2.0)
     yaw_tolerance_deg: float = _f(2.0, 0.1, 45.0)
@@ -259,7 +262,7 @@ def parse_config(data: Any, where: str = "<config>") -> Config:
         data = {}
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: expected a mapping at the top level, got {type(data).__name__}")
-    out = {}
+    out: dict[str, Any] = {}
     hints = typing.get_type_hints(Config)
     for key, value in data.items():
         if not isinstance(key, str):

@@ -241,11 +241,21 @@ class Daemon:
         self.stats.states.append((now, after.name, reason))
         self.link.set_approach_state(after)
         self.notifier.status(f"approach {after.name}")
+        if before is ApproachState.ABORT and after is ApproachState.IDLE:
+            # the abort is over and we stop streaming: hand back to PX4's hold rather than to its
+            # offboard-loss failsafe (a pilot take-over goes to IDLE from other states and is left alone)
+            self._spawn(self._hand_back())
         sev = MavSeverity.WARNING if after is ApproachState.ABORT else MavSeverity.INFO
         self._spawn(self.link.send_statustext(f"companion: {text}"[:50], int(sev)))
         if self.recorder is not None:
             self.recorder.json(TOPIC_STATE, "companion.StateChange",
                                {"from": before.name, "to": after.name, "reason": reason}, now)
+
+    async def _hand_back(self) -> None:
+        status = self.link.autopilot_status(self.clock())
+        if status is not None and status.offboard:
+            ok = await self.link.request_mode(int(MainMode.AUTO), AUTO_LOITER_SUB_MODE, timeout_s=1.0)
+            log.info("approach ended: PX4 hold (AUTO_LOITER) %s", "accepted" if ok else "NOT acknowledged")
 
     async def _request_offboard(self) -> None:
         ok = await self.link.request_offboard(timeout_s=1.0)

@@ -48,6 +48,9 @@ guidance:
   max_speed_v_mps: 0.5
   max_yaw_rate_dps: 30.0
   offboard_warmup_s: 1.0
+  offboard_accept_timeout_s: 3.0
+  brake_mps2: 0.5
+  brake_yaw_dps2: 90.0
   identify_timeout_s: 20.0
   position_tolerance_m: 0.05
   yaw_tolerance_deg: 2.0

@@ -1,0 +1,295 @@
+"""The approach state machine (DESIGN.md "Approach states"): pure functions of the inputs and the time.
+
+``next_state(state, inputs, now_ns, cfg) -> Transition`` picks the next state; every change carries a
+reason the daemon logs and sends as STATUSTEXT. ``entry_refusal`` says why an arm command is refused,
+``should_request_offboard`` when to send MAV_CMD_DO_SET_MODE(OFFBOARD), and ``link_problem`` /
+``target_problem`` name what is wrong with the autopilot link or the target (None: nothing).
+
+Timing rules (all ages are ``now_ns`` minus a timestamp; a limit is exceeded only when strictly passed,
+except the target-lost abort, which fires once the loss has lasted ``target_lost_abort_s``):
+- link lost: heartbeat or vehicle position older than ``link_timeout_s``, or the link marked disconnected;
+- target lost: no/non-finite/unconfident estimate, estimate or frames older than ``frame_stale_s``, or an
+  estimate whose waypoints would lie outside the envelope (see ``target_problem``).
+An abort before OFFBOARD was ever reached goes straight to IDLE: we were never in control, so there is
+nothing to climb and the setpoint stream simply stops.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+from typing import assert_never
+
+from companion.config import GuidanceConfig
+from companion.domain import ApproachState, AutopilotStatus, SleeveEstimate, Vec3, VehicleState
+
+__all__ = [
+    "ACTIVE_STATES",
+    "MAV_LANDED_STATE_IN_AIR",
+    "OFFBOARD_ACCEPT_TIMEOUT_S",
+    "GuidanceInputs",
+    "OperatorCommand",
+    "Transition",
+    "entry_refusal",
+    "estimate_is_finite",
+    "link_problem",
+    "next_state",
+    "should_request_offboard",
+    "target_lost_s",
+    "target_problem",
+    "vehicle_is_finite",
+]
+
+# After MAV_CMD_DO_SET_MODE(OFFBOARD) is sent, PX4 must be in OFFBOARD within this time, else the approach
+# ends (IDLE). Not in GuidanceConfig yet; see the report.
+OFFBOARD_ACCEPT_TIMEOUT_S = 3.0
+MAV_LANDED_STATE_IN_AIR = 2  # MAV_LANDED_STATE_IN_AIR
+
+ACTIVE_STATES = frozenset(s for s in ApproachState if s is not ApproachState.IDLE)
+
+
+class OperatorCommand(enum.Enum):
+    """The ground station's command event of this tick (MAV_CMD_USER_1 param1 = 1 arm, 0 abort)."""
+
+    NONE = "none"
+    ARM = "arm"
+    ABORT = "abort"
+
+
+@dataclass(frozen=True)
+class GuidanceInputs:
+    """Everything ``next_state`` looks at. Timestamps are on the companion monotonic clock (ns).
+
+    ``controller.guidance_step`` builds these from the daemon's per-tick inputs and its own memory.
+    """
+
+    t_state_entered_ns: int  # when the current state was entered (HOVER_IDENTIFY: when streaming began)
+    command: OperatorCommand = OperatorCommand.NONE
+    autopilot: AutopilotStatus | None = None
+    vehicle: VehicleState | None = None
+    estimate: SleeveEstimate | None = None
+    t_last_frame_ns: int | None = None  # newest camera frame seen (None: none yet)
+    arm_p_ned_m: Vec3 | None = None  # vehicle position when the approach was armed (envelope centre)
+    offboard_reached: bool = False  # PX4 was in OFFBOARD at some point since this approach was armed
+    t_offboard_requested_ns: int | None = None  # when DO_SET_MODE(OFFBOARD) was sent (None: not yet)
+    offboard_denied: bool = False  # the autopilot answered that DO_SET_MODE with a refusal
+    t_target_lost_since_ns: int | None = None  # first tick of the current target loss (None: not lost)
+    mid_reached: bool = False  # commanded and vehicle pose at the mid waypoint, within tolerance
+    dock_reached: bool = False  # commanded and vehicle pose at the docked pose, within tolerance
+    t_abort_top_since_ns: int | None = None  # ABORT: when the climb reached its top (None: not yet)
+
+
+@dataclass(frozen=True)
+class Transition:
+    """The state for this tick and why; ``reason`` is empty when nothing worth reporting happened."""
+
+    state: ApproachState
+    reason: str = ""
+
+
+def _age_s(now_ns: int, t_ns: int) -> float:
+    return (now_ns - t_ns) * 1e-9
+
+
+def _finite(*xs: float) -> bool:
+    return all(math.isfinite(x) for x in xs)
+
+
+def vehicle_is_finite(v: VehicleState) -> bool:
+    return _finite(*v.p_ned_m, *v.v_ned_mps, *v.q_ned_frd) and any(abs(c) > 1e-9 for c in v.q_ned_frd)
+
+
+def estimate_is_finite(e: SleeveEstimate) -> bool:
+    return _finite(*e.p_ned_m, e.yaw_rad)
+
+
+def _autopilot_problem(ap: AutopilotStatus | None, now_ns: int, cfg: GuidanceConfig) -> str | None:
+    if ap is None:
+        return "no heartbeat from the autopilot"
+    if not ap.connected:
+        return "link to the autopilot lost"
+    age = _age_s(now_ns, ap.t_ns)
+    if age > cfg.link_timeout_s:
+        return f"no autopilot heartbeat for {age:.1f} s"
+    return None
+
+
+def link_problem(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> str | None:
+    """What is wrong with the autopilot link or the vehicle state, or None."""
+    problem = _autopilot_problem(inputs.autopilot, now_ns, cfg)
+    if problem is not None:
+        return problem
+    v = inputs.vehicle
+    if v is None:
+        return "no vehicle position from the autopilot"
+    if not vehicle_is_finite(v):
+        return "vehicle position not finite"
+    age = _age_s(now_ns, v.t_ns)
+    if age > cfg.link_timeout_s:
+        return f"no vehicle position for {age:.1f} s"
+    return None
+
+
+def target_problem(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> str | None:
+    """Why the sleeve estimate cannot be flown to now, or None.
+
+    An estimate is usable when it is finite, confident, seen within ``frame_stale_s``, the camera frames are
+    fresh, and (once armed) its mid waypoint lies inside the envelope: within ``max_radius_m`` of the arming
+    position horizontally and not more than ``max_radius_m`` above it.
+    """
+    if inputs.t_last_frame_ns is None:
+        return "no camera frames"
+    frame_age = _age_s(now_ns, inputs.t_last_frame_ns)
+    if frame_age > cfg.frame_stale_s:
+        return f"camera frames stale ({frame_age:.2f} s old)"
+    e = inputs.estimate
+    if e is None:
+        return "no sleeve estimate"
+    if not estimate_is_finite(e):
+        return "sleeve estimate not finite"
+    if not e.confident:
+        return "sleeve estimate not confident"
+    seen_age = e.age_s(now_ns)
+    if seen_age > cfg.frame_stale_s:
+        return f"sleeve not seen for {seen_age:.2f} s"
+    arm = inputs.arm_p_ned_m
+    if arm is not None:
+        dh = math.hypot(e.p_ned_m[0] - arm[0], e.p_ned_m[1] - arm[1])
+        z_mid = e.p_ned_m[2] - cfg.dock_height_m - cfg.delta_m
+        if dh > cfg.max_radius_m or z_mid < arm[2] - cfg.max_radius_m:
+            return f"sleeve estimate outside the {cfg.max_radius_m:g} m envelope around the arming position"
+    return None
+
+
+def target_lost_s(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> float:
+    """How long the target has been lost (0 when it is usable now)."""
+    if target_problem(inputs, now_ns, cfg) is None:
+        return 0.0
+    if inputs.t_target_lost_since_ns is None:
+        return 0.0
+    return max(0.0, _age_s(now_ns, inputs.t_target_lost_since_ns))
+
+
+def entry_refusal(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> str | None:
+    """Why an arm command must be refused now (the daemon answers DENIED with this text), or None."""
+    problem = link_problem(inputs, now_ns, cfg)
+    if problem is not None:
+        return problem
+    ap = inputs.autopilot
+    assert ap is not None  # link_problem checked it
+    if not ap.armed:
+        return "vehicle not armed"
+    if ap.landed_state != MAV_LANDED_STATE_IN_AIR:
+        return f"vehicle not in air (landed state {ap.landed_state})"
+    return None
+
+
+def should_request_offboard(state: ApproachState, inputs: GuidanceInputs, now_ns: int,
+                            cfg: GuidanceConfig) -> bool:
+    """Send DO_SET_MODE(OFFBOARD) now? Once per approach, after ``offboard_warmup_s`` of streaming."""
+    return (state is ApproachState.HOVER_IDENTIFY and not inputs.offboard_reached
+            and inputs.t_offboard_requested_ns is None
+            and _age_s(now_ns, inputs.t_state_entered_ns) >= cfg.offboard_warmup_s
+            and link_problem(inputs, now_ns, cfg) is None)
+
+
+def _abort(inputs: GuidanceInputs, reason: str) -> Transition:
+    if inputs.offboard_reached:
+        return Transition(ApproachState.ABORT, f"abort: {reason}")
+    return Transition(ApproachState.IDLE, f"approach ended before OFFBOARD: {reason}")
+
+
+def _common_exit(state: ApproachState, inputs: GuidanceInputs, now_ns: int,
+                 cfg: GuidanceConfig) -> Transition | None:
+    """Exits shared by every active state, in priority order."""
+    ap = inputs.autopilot
+    ap_fresh = _autopilot_problem(ap, now_ns, cfg) is None
+    if ap_fresh and ap is not None:
+        if inputs.offboard_reached and not ap.offboard:
+            mode = ap.mode_name or str(ap.main_mode)
+            return Transition(ApproachState.IDLE, f"autopilot left OFFBOARD (now {mode}): approach ended, "
+                                                  "re-arm to start again")
+        if not ap.armed:
+            return Transition(ApproachState.IDLE, "vehicle disarmed: approach ended")
+    if not inputs.offboard_reached:
+        if inputs.offboard_denied:
+            return Transition(ApproachState.IDLE, "autopilot denied OFFBOARD: approach ended")
+        if (inputs.t_offboard_requested_ns is not None
+                and _age_s(now_ns, inputs.t_offboard_requested_ns) > OFFBOARD_ACCEPT_TIMEOUT_S):
+            return Transition(ApproachState.IDLE, f"autopilot did not enter OFFBOARD within "
+                                                  f"{OFFBOARD_ACCEPT_TIMEOUT_S:g} s: approach ended")
+    if state is ApproachState.ABORT:
+        return None  # an abort in progress carries on through operator aborts and link trouble
+    if inputs.command is OperatorCommand.ABORT:
+        return _abort(inputs, "operator abort")
+    problem = link_problem(inputs, now_ns, cfg)
+    if problem is not None:
+        return _abort(inputs, problem)
+    return None
+
+
+def _lost_abort(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> Transition | None:
+    lost = target_lost_s(inputs, now_ns, cfg)
+    if lost >= cfg.target_lost_abort_s:
+        problem = target_problem(inputs, now_ns, cfg)
+        return _abort(inputs, f"target lost for {lost:.1f} s ({problem})")
+    return None
+
+
+def next_state(state: ApproachState, inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> Transition:
+    """The state for this tick. Pure: the same arguments always give the same answer."""
+    if state is not ApproachState.IDLE:
+        common = _common_exit(state, inputs, now_ns, cfg)
+        if common is not None:
+            return common
+    stay = Transition(state)
+    match state:
+        case ApproachState.IDLE:
+            if inputs.command is not OperatorCommand.ARM:
+                return stay
+            refusal = entry_refusal(inputs, now_ns, cfg)
+            if refusal is not None:
+                return Transition(ApproachState.IDLE, f"arm refused: {refusal}")
+            return Transition(ApproachState.HOVER_IDENTIFY, "approach armed: hovering to identify the sleeve")
+        case ApproachState.HOVER_IDENTIFY:
+            waited = _age_s(now_ns, inputs.t_state_entered_ns)
+            problem = target_problem(inputs, now_ns, cfg)
+            ap = inputs.autopilot
+            if problem is None and inputs.offboard_reached and ap is not None and ap.offboard:
+                e = inputs.estimate
+                assert e is not None
+                return Transition(ApproachState.POSITION_ADJUST,
+                                  f"sleeve identified at ({e.p_ned_m[0]:.2f}, {e.p_ned_m[1]:.2f}, "
+                                  f"{e.p_ned_m[2]:.2f}) yaw {math.degrees(e.yaw_rad):.1f} deg: "
+                                  "flying to the mid waypoint")
+            if waited > cfg.identify_timeout_s:
+                return _abort(inputs, f"no usable sleeve estimate within {cfg.identify_timeout_s:g} s "
+                                      f"({problem or 'OFFBOARD not reached'})")
+            return stay
+        case ApproachState.POSITION_ADJUST:
+            lost = _lost_abort(inputs, now_ns, cfg)
+            if lost is not None:
+                return lost
+            if inputs.mid_reached and target_problem(inputs, now_ns, cfg) is None:
+                return Transition(ApproachState.ALTITUDE_ADJUST,
+                                  "mid waypoint reached: descending to dock height")
+            return stay
+        case ApproachState.ALTITUDE_ADJUST:
+            lost = _lost_abort(inputs, now_ns, cfg)
+            if lost is not None:
+                return lost
+            if inputs.dock_reached and target_problem(inputs, now_ns, cfg) is None:
+                return Transition(ApproachState.HOLD, "docking height reached: holding the docked pose")
+            return stay
+        case ApproachState.HOLD:
+            lost = _lost_abort(inputs, now_ns, cfg)
+            return lost if lost is not None else stay
+        case ApproachState.ABORT:
+            top = inputs.t_abort_top_since_ns
+            if top is not None and _age_s(now_ns, top) >= cfg.abort_hold_s:
+                return Transition(ApproachState.IDLE,
+                                  "abort complete: climbed clear, stopping the setpoint stream")
+            return stay
+        case _:
+            assert_never(state)

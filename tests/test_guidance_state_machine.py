@@ -1,0 +1,292 @@
+"""The approach state machine: every (state x event) pair, entry refusals, timing exactly at the limits."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+
+from companion.config import GuidanceConfig
+from companion.domain import ApproachState, AutopilotStatus, SleeveEstimate, VehicleState
+from companion.guidance.state_machine import (
+    OFFBOARD_ACCEPT_TIMEOUT_S,
+    GuidanceInputs,
+    OperatorCommand,
+    entry_refusal,
+    link_problem,
+    next_state,
+    should_request_offboard,
+    target_problem,
+)
+
+S = ApproachState
+CFG = GuidanceConfig()
+NOW = 100 * 10**9
+SEC = 10**9
+POSCTL, OFFBOARD = 3, 6
+ARM_P = (-12.5, 14.5, -15.5)
+SLEEVE_P = (-14.5, 14.5, -11.1)
+
+
+def ap(
+    now: int = NOW, mode: int = OFFBOARD, armed: bool = True, landed: int = 2, connected: bool = True
+) -> AutopilotStatus:
+    return AutopilotStatus(
+        now, armed, mode, 0, "OFFBOARD" if mode == OFFBOARD else "POSCTL", landed, connected
+    )
+
+
+def vehicle(now: int = NOW, p: tuple[float, float, float] = ARM_P) -> VehicleState:
+    return VehicleState(now, p)
+
+
+def estimate(
+    now: int = NOW,
+    confident: bool = True,
+    p: tuple[float, float, float] = SLEEVE_P,
+    yaw: float = -math.pi / 2,
+) -> SleeveEstimate:
+    return SleeveEstimate(now, p, yaw, (0.01, 0.01, 0.01), 0.01, 20, now, confident)
+
+
+def nominal(state: ApproachState) -> GuidanceInputs:
+    """Inputs under which ``state`` just carries on."""
+    base = GuidanceInputs(
+        t_state_entered_ns=NOW - SEC,
+        autopilot=ap(),
+        vehicle=vehicle(),
+        t_last_frame_ns=NOW,
+        arm_p_ned_m=ARM_P,
+        offboard_reached=True,
+        t_offboard_requested_ns=NOW - 2 * SEC,
+    )
+    if state is S.IDLE:
+        return GuidanceInputs(
+            t_state_entered_ns=NOW - SEC, autopilot=ap(mode=POSCTL), vehicle=vehicle(), t_last_frame_ns=NOW
+        )
+    if state is S.HOVER_IDENTIFY:
+        return base  # waiting for an estimate, in OFFBOARD
+    if state is S.ABORT:
+        return dataclasses.replace(base, estimate=estimate())
+    return dataclasses.replace(base, estimate=estimate())
+
+
+def lost_for(seconds: float) -> dict[str, object]:
+    return {"estimate": None, "t_target_lost_since_ns": NOW - round(seconds * SEC)}
+
+
+EVENTS: dict[str, dict[str, object]] = {
+    "nothing": {},
+    "arm": {"command": OperatorCommand.ARM},
+    "arm_on_ground": {"command": OperatorCommand.ARM, "autopilot": ap(landed=1)},
+    "operator_abort": {"command": OperatorCommand.ABORT},
+    "link_lost": {"autopilot": ap(now=NOW - round((CFG.link_timeout_s + 0.1) * SEC))},
+    "link_disconnected": {"autopilot": ap(connected=False)},
+    "vehicle_state_stale": {"vehicle": vehicle(now=NOW - 2 * SEC)},
+    "left_offboard": {"autopilot": ap(mode=POSCTL)},
+    "disarmed": {"autopilot": ap(armed=False)},
+    "offboard_denied": {"offboard_reached": False, "offboard_denied": True, "autopilot": ap(mode=POSCTL)},
+    "confident_estimate": {"estimate": estimate()},
+    "target_lost_briefly": lost_for(1.0),
+    "target_lost_long": lost_for(CFG.target_lost_abort_s),
+    "estimate_unconfident_long": {
+        "estimate": estimate(confident=False),
+        "t_target_lost_since_ns": NOW - round(CFG.target_lost_abort_s * SEC),
+    },
+    "frames_stale_long": {
+        "t_last_frame_ns": NOW - SEC,
+        "t_target_lost_since_ns": NOW - round(CFG.target_lost_abort_s * SEC),
+    },
+    "identify_timeout": {"t_state_entered_ns": NOW - round((CFG.identify_timeout_s + 0.1) * SEC)},
+    "mid_reached": {"mid_reached": True},
+    "dock_reached": {"dock_reached": True},
+    "abort_done": {"t_abort_top_since_ns": NOW - round(CFG.abort_hold_s * SEC)},
+}
+
+ID, HI, PA, AA, H, AB = S.IDLE, S.HOVER_IDENTIFY, S.POSITION_ADJUST, S.ALTITUDE_ADJUST, S.HOLD, S.ABORT
+# rows: events; columns: IDLE, HOVER_IDENTIFY, POSITION_ADJUST, ALTITUDE_ADJUST, HOLD, ABORT
+# fmt: off
+TABLE: dict[str, tuple[ApproachState, ...]] = {
+    "nothing":                   (ID, HI, PA, AA, H, AB),
+    "arm":                       (HI, HI, PA, AA, H, AB),
+    "arm_on_ground":             (ID, HI, PA, AA, H, AB),
+    "operator_abort":            (ID, AB, AB, AB, AB, AB),
+    "link_lost":                 (ID, AB, AB, AB, AB, AB),
+    "link_disconnected":         (ID, AB, AB, AB, AB, AB),
+    "vehicle_state_stale":       (ID, AB, AB, AB, AB, AB),
+    "left_offboard":             (ID, ID, ID, ID, ID, ID),
+    "disarmed":                  (ID, ID, ID, ID, ID, ID),
+    "offboard_denied":           (ID, ID, ID, ID, ID, ID),
+    "confident_estimate":        (ID, PA, PA, AA, H, AB),
+    "target_lost_briefly":       (ID, HI, PA, AA, H, AB),
+    "target_lost_long":          (ID, HI, AB, AB, AB, AB),
+    "estimate_unconfident_long": (ID, HI, AB, AB, AB, AB),
+    "frames_stale_long":         (ID, HI, AB, AB, AB, AB),
+    "identify_timeout":          (ID, AB, PA, AA, H, AB),
+    "mid_reached":               (ID, HI, AA, AA, H, AB),
+    "dock_reached":              (ID, HI, PA, H, H, AB),
+    "abort_done":                (ID, HI, PA, AA, H, ID),
+}
+# fmt: on
+STATES = (ID, HI, PA, AA, H, AB)
+
+
+def test_the_table_covers_every_event_and_every_state() -> None:
+    assert set(TABLE) == set(EVENTS)
+    assert all(len(row) == len(STATES) for row in TABLE.values())
+    assert set(STATES) == set(ApproachState)
+
+
+@pytest.mark.parametrize("event", sorted(EVENTS))
+@pytest.mark.parametrize("state", STATES, ids=lambda s: s.name)
+def test_each_state_answers_each_event_as_the_table_says(state: ApproachState, event: str) -> None:
+    inputs = dataclasses.replace(nominal(state), **EVENTS[event])  # type: ignore[arg-type]
+    expected = TABLE[event][STATES.index(state)]
+    tr = next_state(state, inputs, NOW, CFG)
+    assert tr.state is expected, tr.reason
+    if tr.state is not state:
+        assert tr.reason, "every state change carries a reason"
+
+
+@pytest.mark.parametrize("state", STATES, ids=lambda s: s.name)
+def test_the_nominal_inputs_change_nothing_and_say_nothing(state: ApproachState) -> None:
+    assert next_state(state, nominal(state), NOW, CFG).reason == ""
+
+
+@pytest.mark.parametrize("state", [HI, PA, AA, H], ids=lambda s: s.name)
+def test_an_abort_before_offboard_was_reached_goes_to_idle_not_abort(state: ApproachState) -> None:
+    inputs = dataclasses.replace(
+        nominal(state),
+        offboard_reached=False,
+        autopilot=ap(mode=POSCTL),
+        t_offboard_requested_ns=None,
+        command=OperatorCommand.ABORT,
+    )
+    tr = next_state(state, inputs, NOW, CFG)
+    assert tr.state is S.IDLE
+    assert "before OFFBOARD" in tr.reason
+
+
+@pytest.mark.parametrize(
+    ("change", "why"),
+    [
+        ({"autopilot": ap(armed=False)}, "not armed"),
+        ({"autopilot": ap(landed=1)}, "not in air"),
+        ({"autopilot": ap(landed=0)}, "not in air"),
+        ({"autopilot": None}, "no heartbeat"),
+        ({"autopilot": ap(connected=False)}, "lost"),
+        ({"autopilot": ap(now=NOW - 2 * SEC)}, "heartbeat"),
+        ({"vehicle": None}, "no vehicle position"),
+        ({"vehicle": vehicle(p=(math.nan, 0.0, 0.0))}, "not finite"),
+    ],
+)
+def test_arming_is_refused_with_a_reason_when_entry_is_unsafe(change: dict[str, object], why: str) -> None:
+    inputs = dataclasses.replace(nominal(S.IDLE), command=OperatorCommand.ARM, **change)  # type: ignore[arg-type]
+    tr = next_state(S.IDLE, inputs, NOW, CFG)
+    assert tr.state is S.IDLE
+    assert tr.reason.startswith("arm refused") and why in tr.reason
+    assert entry_refusal(inputs, NOW, CFG) is not None
+
+
+def test_arming_is_accepted_when_armed_in_air_and_linked() -> None:
+    inputs = dataclasses.replace(nominal(S.IDLE), command=OperatorCommand.ARM)
+    assert entry_refusal(inputs, NOW, CFG) is None
+    assert next_state(S.IDLE, inputs, NOW, CFG).state is S.HOVER_IDENTIFY
+
+
+def test_the_link_is_lost_only_once_the_heartbeat_is_strictly_older_than_the_timeout() -> None:
+    limit = round(CFG.link_timeout_s * SEC)
+    at = dataclasses.replace(nominal(S.POSITION_ADJUST), autopilot=ap(now=NOW - limit))
+    past = dataclasses.replace(at, autopilot=ap(now=NOW - limit - 1))
+    assert link_problem(at, NOW, CFG) is None
+    assert next_state(S.POSITION_ADJUST, at, NOW, CFG).state is S.POSITION_ADJUST
+    assert link_problem(past, NOW, CFG) is not None
+    assert next_state(S.POSITION_ADJUST, past, NOW, CFG).state is S.ABORT
+
+
+def test_frames_are_stale_only_once_strictly_older_than_frame_stale_s() -> None:
+    limit = round(CFG.frame_stale_s * SEC)
+    at = dataclasses.replace(nominal(S.HOLD), t_last_frame_ns=NOW - limit)
+    assert target_problem(at, NOW, CFG) is None
+    problem = target_problem(dataclasses.replace(at, t_last_frame_ns=NOW - limit - 1), NOW, CFG)
+    assert problem is not None and "stale" in problem
+
+
+def test_a_target_lost_just_under_the_abort_time_holds_and_at_the_abort_time_aborts() -> None:
+    limit = round(CFG.target_lost_abort_s * SEC)
+    under = dataclasses.replace(
+        nominal(S.ALTITUDE_ADJUST), estimate=None, t_target_lost_since_ns=NOW - limit + 1
+    )
+    assert next_state(S.ALTITUDE_ADJUST, under, NOW, CFG).state is S.ALTITUDE_ADJUST
+    at = dataclasses.replace(under, t_target_lost_since_ns=NOW - limit)
+    tr = next_state(S.ALTITUDE_ADJUST, at, NOW, CFG)
+    assert tr.state is S.ABORT and "target lost" in tr.reason
+
+
+@pytest.mark.parametrize(
+    ("change", "why"),
+    [
+        ({"estimate": None}, "no sleeve estimate"),
+        ({"estimate": estimate(confident=False)}, "not confident"),
+        ({"estimate": estimate(p=(math.inf, 0.0, 0.0))}, "not finite"),
+        ({"estimate": estimate(yaw=math.nan)}, "not finite"),
+        ({"estimate": dataclasses.replace(estimate(), t_last_observation_ns=NOW - SEC)}, "not seen"),
+        ({"estimate": estimate(p=(ARM_P[0] + CFG.max_radius_m + 1.0, ARM_P[1], SLEEVE_P[2]))}, "outside"),
+        ({"estimate": estimate(p=(ARM_P[0], ARM_P[1], ARM_P[2] - CFG.max_radius_m))}, "outside"),
+        ({"t_last_frame_ns": None}, "no camera frames"),
+    ],
+)
+def test_target_problems_are_named(change: dict[str, object], why: str) -> None:
+    inputs = dataclasses.replace(nominal(S.POSITION_ADJUST), **change)  # type: ignore[arg-type]
+    problem = target_problem(inputs, NOW, CFG)
+    assert problem is not None and why in problem
+
+
+def test_offboard_is_requested_once_after_the_warmup_and_not_before() -> None:
+    start = GuidanceInputs(
+        t_state_entered_ns=NOW, autopilot=ap(mode=POSCTL), vehicle=vehicle(), arm_p_ned_m=ARM_P
+    )
+    warm = round(CFG.offboard_warmup_s * SEC)
+    assert not should_request_offboard(S.HOVER_IDENTIFY, start, NOW + warm - 1, CFG)
+    later = dataclasses.replace(
+        start, autopilot=ap(now=NOW + warm, mode=POSCTL), vehicle=vehicle(now=NOW + warm)
+    )
+    assert should_request_offboard(S.HOVER_IDENTIFY, later, NOW + warm, CFG)
+    sent = dataclasses.replace(later, t_offboard_requested_ns=NOW + warm)
+    assert not should_request_offboard(S.HOVER_IDENTIFY, sent, NOW + warm, CFG)
+    for state in (ID, PA, AA, H, AB):
+        assert not should_request_offboard(state, later, NOW + warm, CFG)
+
+
+def test_offboard_not_entered_within_the_accept_timeout_ends_the_approach() -> None:
+    limit = round(OFFBOARD_ACCEPT_TIMEOUT_S * SEC)
+    inputs = dataclasses.replace(
+        nominal(S.HOVER_IDENTIFY),
+        offboard_reached=False,
+        autopilot=ap(mode=POSCTL),
+        t_offboard_requested_ns=NOW - limit,
+    )
+    assert next_state(S.HOVER_IDENTIFY, inputs, NOW, CFG).state is S.HOVER_IDENTIFY
+    late = dataclasses.replace(inputs, t_offboard_requested_ns=NOW - limit - 1)
+    tr = next_state(S.HOVER_IDENTIFY, late, NOW, CFG)
+    assert tr.state is S.IDLE and "did not enter OFFBOARD" in tr.reason
+
+
+def test_a_confident_estimate_does_not_start_the_approach_before_offboard() -> None:
+    inputs = dataclasses.replace(
+        nominal(S.HOVER_IDENTIFY),
+        offboard_reached=False,
+        autopilot=ap(mode=POSCTL),
+        t_offboard_requested_ns=None,
+        estimate=estimate(),
+    )
+    assert next_state(S.HOVER_IDENTIFY, inputs, NOW, CFG).state is S.HOVER_IDENTIFY
+
+
+def test_an_abort_in_progress_ignores_link_trouble_and_repeated_aborts() -> None:
+    inputs = dataclasses.replace(
+        nominal(S.ABORT), command=OperatorCommand.ABORT, vehicle=vehicle(now=NOW - 10 * SEC)
+    )
+    assert next_state(S.ABORT, inputs, NOW, CFG) == next_state(S.ABORT, nominal(S.ABORT), NOW, CFG)
+    assert next_state(S.ABORT, inputs, NOW, CFG).state is S.ABORT
