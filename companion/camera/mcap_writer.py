@@ -1,0 +1,233 @@
+"""Write MCAP recordings that ``McapSource`` (and Foxglove, ``ros2 bag``) read back.
+
+Camera frames go out as ROS 2 ``sensor_msgs/msg/Image`` / ``CompressedImage`` + ``CameraInfo`` (CDR, ros2msg
+schemas) on the configured topics. Any other channel can be added with ``write_json`` (JSON messages with a
+JSON schema: vehicle states, detections, setpoints), ``write_ros2`` (any ros2msg type) or the raw ``write``.
+
+Writing is atomic: everything goes to ``OUT.partial``; ``close()`` finishes the file (summary, footer),
+flushes it to disk and renames it to ``OUT``. A recording that fails part way leaves only ``OUT.partial``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any
+
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType
+from mcap.writer import Writer as _McapWriter
+
+from companion import __version__
+from companion.camera import ros_msgs
+from companion.config import CameraConfig
+from companion.domain import RGBDFrame
+from companion.errors import RecordingError
+
+__all__ = ["FrameTopics", "McapWriter", "compressed_topic", "to_jsonable"]
+
+_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+
+
+@dataclass(frozen=True)
+class FrameTopics:
+    """Where camera frames live in a recording (defaults: the RealSense ROS 2 wrapper's names)."""
+
+    color: str = "/camera/camera/color/image_raw"
+    depth: str = "/camera/camera/aligned_depth_to_color/image_raw"
+    info: str = "/camera/camera/color/camera_info"
+
+    @staticmethod
+    def from_config(cfg: CameraConfig) -> FrameTopics:
+        return FrameTopics(cfg.color_topic, cfg.depth_topic, cfg.info_topic)
+
+
+def to_jsonable(value: Any) -> Any:
+    """Plain JSON values from dataclasses, enums, tuples, numpy scalars/arrays (non-finite floats -> None)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: to_jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, enum.Enum):
+        return value.name
+    if isinstance(value, dict):
+        return {str(k): to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_jsonable(v) for v in value]
+    if hasattr(value, "tolist"):  # numpy arrays and scalars
+        return to_jsonable(value.tolist())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+class McapWriter:
+    """An MCAP file being written. Use as a context manager or call ``close()``.
+
+    ``path``: the final file name; data goes to ``path + '.partial'`` until ``close()``.
+    ``compression``: "zstd" (default), "lz4" or "none".
+    """
+
+    def __init__(self, path: str | os.PathLike[str], *, compression: str = "zstd",
+                 chunk_size: int = 4 * 1024 * 1024, overwrite: bool = True) -> None:
+        self.path = Path(path)
+        self.partial_path = self.path.with_name(self.path.name + ".partial")
+        if not overwrite and self.path.exists():
+            raise RecordingError(f"{self.path}: already exists")
+        try:
+            comp = _COMPRESSION[compression]
+        except KeyError:
+            raise RecordingError(f"unknown MCAP compression {compression!r} "
+                                 "(expected zstd, lz4 or none)") from None
+        try:
+            self._file: IO[bytes] = open(self.partial_path, "wb")  # noqa: SIM115 - closed in close()/abort()
+        except OSError as err:
+            raise RecordingError(f"{self.partial_path}: cannot create: {err.strerror or err}") from err
+        self._writer = _McapWriter(self._file, chunk_size=chunk_size, compression=comp)
+        self._writer.start(profile="ros2", library=f"companion {__version__}")
+        self._schemas: dict[tuple[str, str, bytes], int] = {}
+        self._channels: dict[str, tuple[int, int]] = {}  # topic -> (channel id, schema id)
+        self._sequence: dict[str, int] = {}
+        self._closed = False
+        self.messages_written = 0
+
+    # -------------------------------------------------------------------------------- generic channels
+
+    def _schema_id(self, name: str, encoding: str, data: bytes) -> int:
+        key = (name, encoding, data)
+        sid = self._schemas.get(key)
+        if sid is None:
+            sid = self._writer.register_schema(name=name, encoding=encoding, data=data)
+            self._schemas[key] = sid
+        return sid
+
+    def write(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes | str,
+              message_encoding: str, data: bytes, log_time_ns: int,
+              publish_time_ns: int | None = None) -> None:
+        """Write one encoded message. The channel is created on first use; a topic keeps its schema."""
+        if self._closed:
+            raise RecordingError(f"{self.path}: writer is closed")
+        sd = schema_data.encode() if isinstance(schema_data, str) else bytes(schema_data)
+        sid = self._schema_id(schema_name, schema_encoding, sd)
+        ch = self._channels.get(topic)
+        if ch is None:
+            cid = self._writer.register_channel(topic=topic, message_encoding=message_encoding, schema_id=sid)
+            self._channels[topic] = ch = (cid, sid)
+        elif ch[1] != sid:
+            raise RecordingError(f"{self.path}: topic {topic} already has another schema than {schema_name}")
+        seq = self._sequence.get(topic, 0)
+        self._sequence[topic] = seq + 1
+        try:
+            self._writer.add_message(channel_id=ch[0], log_time=int(log_time_ns),
+                                     publish_time=int(log_time_ns if publish_time_ns is None
+                                                      else publish_time_ns),
+                                     sequence=seq, data=data)
+        except OSError as err:
+            raise RecordingError(f"{self.partial_path}: write failed: {err.strerror or err}") from err
+        self.messages_written += 1
+
+    def write_ros2(self, topic: str, schema_name: str, msgdef_text: str, message: Any,
+                   log_time_ns: int) -> None:
+        """Write a ROS 2 message (a dict) as CDR under its ros2msg definition (schema encoding ros2msg)."""
+        data = ros_msgs.encode_ros2(schema_name, msgdef_text, message)
+        self.write(topic, schema_name, SchemaEncoding.ROS2, msgdef_text, MessageEncoding.CDR, data,
+                   log_time_ns)
+
+    def write_json(self, topic: str, schema_name: str, message: Any, log_time_ns: int,
+                   json_schema: dict[str, Any] | str | None = None) -> None:
+        """Write a JSON message (dicts, dataclasses, enums, numpy values are converted by ``to_jsonable``).
+
+        ``json_schema`` defaults to ``{"type": "object"}``; Foxglove shows the fields either way.
+        """
+        schema = json_schema if json_schema is not None else {"type": "object"}
+        schema_text = schema if isinstance(schema, str) else json.dumps(schema, sort_keys=True)
+        try:
+            data = json.dumps(to_jsonable(message), allow_nan=False, separators=(",", ":")).encode()
+        except (TypeError, ValueError) as err:
+            raise RecordingError(f"{self.path}: {topic}: message is not JSON-serialisable: {err}") from err
+        self.write(topic, schema_name, SchemaEncoding.JSONSchema, schema_text, MessageEncoding.JSON, data,
+                   log_time_ns)
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+
+    # ---------------------------------------------------------------------------------- camera frames
+
+    def write_frame(self, frame: RGBDFrame, topics: FrameTopics | None = None, *,
+                    color_encoding: str = "rgb8", depth_encoding: str = "32FC1",
+                    compress_color: str | None = None, log_time_ns: int | None = None,
+                    frame_id: str = "camera_color_optical_frame", write_info: bool = True) -> None:
+        """Write colour, depth and camera info of one frame, all stamped ``frame.t_ns``.
+
+        ``color_encoding``: rgb8 | bgr8 (raw ``Image``), ignored when ``compress_color`` is png | jpeg
+        (``CompressedImage`` on ``<color topic>/compressed``). ``depth_encoding``: 32FC1 (metres, exact) or
+        16UC1 (millimetres). ``log_time_ns`` defaults to the frame time.
+        """
+        tp = topics or FrameTopics()
+        t = frame.t_ns if log_time_ns is None else log_time_ns
+        if write_info:  # first, so a reader knows the intrinsics before the images arrive
+            imsg = ros_msgs.camera_info_msg(frame.intrinsics, frame.t_ns, frame_id)
+            self.write_ros2(tp.info, ros_msgs.CAMERA_INFO, ros_msgs.MSGDEFS[ros_msgs.CAMERA_INFO], imsg, t)
+        if color_encoding not in ros_msgs.COLOR_ENCODINGS:
+            raise RecordingError(f"unsupported colour encoding {color_encoding!r} "
+                                 f"(supported: {', '.join(ros_msgs.COLOR_ENCODINGS)})")
+        if depth_encoding not in ros_msgs.DEPTH_ENCODINGS:
+            raise RecordingError(f"unsupported depth encoding {depth_encoding!r} "
+                                 f"(supported: {', '.join(ros_msgs.DEPTH_ENCODINGS)})")
+        if compress_color is not None:
+            msg = ros_msgs.compressed_msg(frame.color_bgr, compress_color, frame.t_ns, frame_id)
+            self.write_ros2(compressed_topic(tp.color), ros_msgs.COMPRESSED_IMAGE,
+                            ros_msgs.MSGDEFS[ros_msgs.COMPRESSED_IMAGE], msg, t)
+        else:
+            msg = ros_msgs.image_msg(frame.color_bgr, color_encoding, frame.t_ns, frame_id)
+            self.write_ros2(tp.color, ros_msgs.IMAGE, ros_msgs.MSGDEFS[ros_msgs.IMAGE], msg, t)
+        dmsg = ros_msgs.image_msg(frame.depth_m, depth_encoding, frame.t_ns, frame_id)
+        self.write_ros2(tp.depth, ros_msgs.IMAGE, ros_msgs.MSGDEFS[ros_msgs.IMAGE], dmsg, t)
+
+    # ------------------------------------------------------------------------------------------ close
+
+    def close(self) -> Path:
+        """Finish the file, flush it to disk and move it to its final name. Idempotent. Returns the path."""
+        if self._closed:
+            return self.path
+        self._closed = True
+        try:
+            self._writer.finish()
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()
+            os.replace(self.partial_path, self.path)
+        except OSError as err:
+            raise RecordingError(f"{self.partial_path}: cannot finish the recording: "
+                                 f"{err.strerror or err}") from err
+        return self.path
+
+    def abort(self) -> None:
+        """Stop writing and delete the partial file (nothing appears under the final name)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._file.close()
+        self.partial_path.unlink(missing_ok=True)
+
+    def __enter__(self) -> McapWriter:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        # A recording stopped by an error elsewhere (camera gone, Ctrl-C, cancellation) is still a valid,
+        # shorter recording; only a failure of the writer itself leaves the .partial file behind.
+        if isinstance(exc, RecordingError) and str(self.partial_path) in str(exc):
+            self._closed = True
+            self._file.close()
+            return
+        self.close()
+
+
+def compressed_topic(color_topic: str) -> str:
+    """The image_transport name of the compressed colour topic."""
+    return color_topic if color_topic.endswith("/compressed") else color_topic + "/compressed"

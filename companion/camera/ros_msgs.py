@@ -1,0 +1,265 @@
+"""ROS 2 image messages without a ROS install: message definitions, CDR encoding and array conversion.
+
+The definitions are the ``ros2msg`` concatenated texts that rosbag2's MCAP storage writes as schemas, so
+files we write open in Foxglove and ``ros2 bag play``; reading uses the schema stored in the file (mcap_ros2
+decoder), so third-party files work too. Conversions between messages and arrays are pure functions.
+
+Depth conventions (DESIGN.md): ``16UC1`` is millimetres, ``32FC1`` is metres; 0 (and NaN/inf) = no data.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable
+from functools import cache
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from companion.domain import CameraIntrinsics
+from companion.errors import RecordingError
+
+__all__ = [
+    "CAMERA_INFO",
+    "COLOR_ENCODINGS",
+    "COMPRESSED_FORMATS",
+    "COMPRESSED_IMAGE",
+    "DEPTH_ENCODINGS",
+    "IMAGE",
+    "MSGDEFS",
+    "camera_info_msg",
+    "color_from_compressed",
+    "color_from_image",
+    "compressed_msg",
+    "depth_from_image",
+    "encode_ros2",
+    "image_msg",
+    "intrinsics_from_camera_info",
+    "stamp_ns",
+]
+
+IMAGE = "sensor_msgs/msg/Image"
+COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
+CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+
+COLOR_ENCODINGS = ("rgb8", "bgr8")
+DEPTH_ENCODINGS = ("16UC1", "32FC1")
+COMPRESSED_FORMATS = ("png", "jpeg")
+
+_SEP = "=" * 80
+_HEADER = f"""{_SEP}
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+{_SEP}
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+"""
+
+MSGDEFS: dict[str, str] = {
+    IMAGE: """std_msgs/Header header
+uint32 height
+uint32 width
+string encoding
+uint8 is_bigendian
+uint32 step
+uint8[] data
+""" + _HEADER,
+    COMPRESSED_IMAGE: """std_msgs/Header header
+string format
+uint8[] data
+""" + _HEADER,
+    CAMERA_INFO: f"""std_msgs/Header header
+uint32 height
+uint32 width
+string distortion_model
+float64[] d
+float64[9] k
+float64[9] r
+float64[12] p
+uint32 binning_x
+uint32 binning_y
+RegionOfInterest roi
+{_SEP}
+MSG: sensor_msgs/RegionOfInterest
+uint32 x_offset
+uint32 y_offset
+uint32 height
+uint32 width
+bool do_rectify
+""" + _HEADER,
+}
+
+U8 = npt.NDArray[np.uint8]
+F32 = npt.NDArray[np.float32]
+
+
+@cache
+def _encoder(schema_name: str, msgdef_text: str) -> Callable[[Any], bytes]:
+    from mcap_ros2._dynamic import serialize_dynamic  # the only CDR encoder mcap_ros2 offers
+
+    encoders = serialize_dynamic(schema_name, msgdef_text)
+    if schema_name not in encoders:
+        raise RecordingError(f"ROS 2 message definition for {schema_name} does not define {schema_name}")
+    fn: Callable[[Any], bytes] = encoders[schema_name]
+    return fn
+
+
+def encode_ros2(schema_name: str, msgdef_text: str, message: Any) -> bytes:
+    """CDR bytes of ``message`` (a dict, nested dicts allowed) under the given ros2msg definition."""
+    try:
+        return _encoder(schema_name, msgdef_text)(message)
+    except (ValueError, TypeError, KeyError, OverflowError, struct.error) as err:
+        raise RecordingError(f"cannot encode a {schema_name} message: {err}") from err
+
+
+def _header(t_ns: int, frame_id: str) -> dict[str, Any]:
+    sec, nanosec = divmod(int(t_ns), 1_000_000_000)
+    return {"stamp": {"sec": sec, "nanosec": nanosec}, "frame_id": frame_id}
+
+
+def stamp_ns(msg: Any) -> int:
+    """The header stamp of a decoded message, in nanoseconds."""
+    st = msg.header.stamp
+    return int(st.sec) * 1_000_000_000 + int(st.nanosec)
+
+
+# --------------------------------------------------------------------------------------------- encoding
+
+def image_msg(image: npt.NDArray[Any], encoding: str, t_ns: int, frame_id: str) -> dict[str, Any]:
+    """A ``sensor_msgs/msg/Image`` dict. Colour input is BGR uint8 (H, W, 3); depth input is float32 metres.
+
+    ``rgb8``/``bgr8``: colour; ``32FC1``: depth in metres (exact); ``16UC1``: depth rounded to millimetres
+    (values beyond 65.535 m are clipped, no data stays 0).
+    """
+    h, w = image.shape[:2]
+    if encoding == "bgr8":
+        data = np.ascontiguousarray(image, dtype=np.uint8).tobytes()
+        step = w * 3
+    elif encoding == "rgb8":
+        data = np.ascontiguousarray(image[..., ::-1], dtype=np.uint8).tobytes()
+        step = w * 3
+    elif encoding == "32FC1":
+        data = np.ascontiguousarray(image, dtype="<f4").tobytes()
+        step = w * 4
+    elif encoding == "16UC1":
+        d = np.nan_to_num(np.asarray(image, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+        mm = np.clip(np.rint(d * 1000.0), 0, 65535).astype("<u2")
+        data = mm.tobytes()
+        step = w * 2
+    else:
+        raise RecordingError(f"unsupported image encoding {encoding!r} for writing "
+                             f"(supported: {', '.join(COLOR_ENCODINGS + DEPTH_ENCODINGS)})")
+    return {"header": _header(t_ns, frame_id), "height": h, "width": w, "encoding": encoding,
+            "is_bigendian": 0, "step": step, "data": data}
+
+
+def compressed_msg(color_bgr: U8, fmt: str, t_ns: int, frame_id: str,
+                   jpeg_quality: int = 95) -> dict[str, Any]:
+    """A ``sensor_msgs/msg/CompressedImage`` dict with PNG (lossless) or JPEG colour."""
+    if fmt not in COMPRESSED_FORMATS:
+        raise RecordingError(f"unsupported compressed format {fmt!r} "
+                             f"(supported: {', '.join(COMPRESSED_FORMATS)})")
+    if fmt == "jpeg":
+        params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
+    else:
+        params = [cv2.IMWRITE_PNG_COMPRESSION, 3]
+    ok, buf = cv2.imencode(".png" if fmt == "png" else ".jpg", np.ascontiguousarray(color_bgr), params)
+    if not ok:  # pragma: no cover - opencv refuses only malformed arrays
+        raise RecordingError(f"cannot encode colour {color_bgr.shape} as {fmt}")
+    # image_transport writes e.g. "bgr8; png compressed bgr8"; the payload colour order is BGR.
+    return {"header": _header(t_ns, frame_id), "format": f"bgr8; {fmt} compressed bgr8",
+            "data": buf.tobytes()}
+
+
+def camera_info_msg(k: CameraIntrinsics, t_ns: int, frame_id: str) -> dict[str, Any]:
+    """A ``sensor_msgs/msg/CameraInfo`` dict (plumb_bob; empty distortion is written as five zeros)."""
+    d = list(k.distortion) if k.distortion else [0.0] * 5
+    model = "plumb_bob" if len(d) == 5 else "rational_polynomial" if len(d) == 8 else "unknown"
+    K = [k.fx_px, 0.0, k.cx_px, 0.0, k.fy_px, k.cy_px, 0.0, 0.0, 1.0]
+    P = [k.fx_px, 0.0, k.cx_px, 0.0, 0.0, k.fy_px, k.cy_px, 0.0, 0.0, 0.0, 1.0, 0.0]
+    return {"header": _header(t_ns, frame_id), "height": k.height_px, "width": k.width_px,
+            "distortion_model": model, "d": [float(x) for x in d], "k": [float(x) for x in K],
+            "r": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], "p": [float(x) for x in P],
+            "binning_x": 0, "binning_y": 0,
+            "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False}}
+
+
+# --------------------------------------------------------------------------------------------- decoding
+
+def _field(msg: Any, *names: str) -> Any:
+    for n in names:
+        if hasattr(msg, n):
+            return getattr(msg, n)
+    raise RecordingError(f"message has none of the fields {', '.join(names)}")
+
+
+def intrinsics_from_camera_info(msg: Any, where: str) -> CameraIntrinsics:
+    """Intrinsics from a decoded CameraInfo (ROS 2 ``k``/``d`` or ROS 1 style ``K``/``D`` field names)."""
+    K = list(_field(msg, "k", "K"))
+    D = tuple(float(x) for x in _field(msg, "d", "D"))
+    w, h = int(msg.width), int(msg.height)
+    if len(K) != 9:
+        raise RecordingError(f"{where}: camera info K has {len(K)} values, expected 9")
+    try:
+        return CameraIntrinsics(w, h, float(K[0]), float(K[4]), float(K[2]), float(K[5]),
+                                D if any(x != 0.0 for x in D) else ())
+    except ValueError as err:
+        raise RecordingError(f"{where}: camera info is not usable: {err}") from err
+
+
+def _pixels(msg: Any, where: str, dtype: str, channels: int) -> npt.NDArray[Any]:
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    item = np.dtype(dtype).itemsize * channels
+    data = msg.data
+    if step < w * item or len(data) < step * h:
+        raise RecordingError(f"{where}: image data has {len(data)} bytes, expected {h} rows of {step} "
+                             f"(width {w} x {item} bytes)")
+    rows = np.frombuffer(data, dtype=np.uint8, count=step * h).reshape(h, step)[:, : w * item]
+    dt = np.dtype(dtype).newbyteorder(">" if int(msg.is_bigendian) else "<")
+    arr = np.ascontiguousarray(rows).view(dt).reshape((h, w, channels) if channels > 1 else (h, w))
+    return arr.astype(np.dtype(dtype), copy=False)  # native byte order
+
+
+def color_from_image(msg: Any, where: str) -> U8:
+    """BGR uint8 (H, W, 3) from a decoded ``Image`` with encoding rgb8 or bgr8."""
+    enc = str(msg.encoding)
+    if enc not in COLOR_ENCODINGS:
+        raise RecordingError(f"{where}: unsupported colour encoding {enc!r} "
+                             f"(supported: {', '.join(COLOR_ENCODINGS)})")
+    px = _pixels(msg, where, "u1", 3)
+    out = px[..., ::-1] if enc == "rgb8" else px
+    return np.ascontiguousarray(out, dtype=np.uint8)
+
+
+def depth_from_image(msg: Any, where: str) -> F32:
+    """float32 metres (H, W) from a decoded ``Image`` with encoding 16UC1 (mm) or 32FC1 (m); no data -> 0."""
+    enc = str(msg.encoding)
+    if enc in ("16UC1", "mono16"):
+        return (_pixels(msg, where, "u2", 1).astype(np.float32) * np.float32(0.001)).astype(np.float32)
+    if enc == "32FC1":
+        d = np.array(_pixels(msg, where, "f4", 1), dtype=np.float32)
+        d[~np.isfinite(d)] = 0.0
+        return d
+    raise RecordingError(f"{where}: unsupported depth encoding {enc!r} "
+                         f"(supported: {', '.join(DEPTH_ENCODINGS)})")
+
+
+def color_from_compressed(msg: Any, where: str) -> U8:
+    """BGR uint8 (H, W, 3) from a decoded ``CompressedImage`` holding JPEG or PNG colour."""
+    fmt = str(msg.format).lower()
+    if not any(f in fmt for f in ("jpeg", "jpg", "png")):
+        raise RecordingError(f"{where}: unsupported compressed format {msg.format!r} (supported: jpeg, png)")
+    buf = np.frombuffer(msg.data, dtype=np.uint8)
+    img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    if img is None:
+        raise RecordingError(f"{where}: compressed image ({len(buf)} bytes, {msg.format!r}) "
+                             "cannot be decoded")
+    # Payloads are BGR in the usual "bgr8; ..." formats; an "rgb8; ..." prefix means the pixels were RGB.
+    if fmt.startswith("rgb8"):
+        img = img[..., ::-1]
+    return np.ascontiguousarray(img, dtype=np.uint8)
+
