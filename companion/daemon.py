@@ -228,7 +228,7 @@ class Daemon:
         if self.recorder is not None:
             self.recorder.json(TOPIC_TICK, "companion.Tick", {
                 "now_ns": now, "command": cmd.name, "autopilot": inputs.autopilot, "vehicle": inputs.vehicle,
-                "estimate_seq": res.seq if res is not None else None,
+                "estimate_frame_t_ns": res.t_ns if res is not None else None,
                 "t_last_frame_ns": inputs.t_last_frame_ns, "offboard_denied": inputs.offboard_denied}, now)
             self.recorder.json(TOPIC_SETPOINT, "companion.Setpoint",
                                {"state": out.state.name, "setpoint": out.setpoint}, now)

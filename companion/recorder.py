@@ -9,7 +9,8 @@ Topics (JSON messages unless noted):
 - ``/companion/perception``: per processed frame, the vehicle state used, the boxes, the observation, the
   estimate after it, timings;
 - ``/companion/tick``: per guidance tick, the inputs (``TickInputs`` minus the estimate, which is referenced by
-  the perception ``seq`` it came from), so replay can re-run guidance exactly;
+  ``estimate_frame_t_ns``, the time of the frame whose perception produced it), so replay can re-run guidance
+  exactly;
 - ``/companion/setpoint``: per tick, the state and the setpoint streamed (or null);
 - ``/companion/state``: state changes with their reason.
 """
