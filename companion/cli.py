@@ -20,6 +20,16 @@ __all__ = ["main"]
 
 COMMANDS: tuple[str, ...] = (
     "companion.commands.config_cmd",
+    "companion.commands.gcs",
+    "companion.commands.vehicle_sim",
+    "companion.commands.record",
+    "companion.commands.replay",
+    "companion.commands.dataset",
+    "companion.commands.eval_detector",
+    "companion.commands.eval_localization",
+    "companion.commands.bench",
+    "companion.commands.sim",
+    "companion.commands.run",
 )
 
 
@@ -37,9 +47,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _StdoutHandler(logging.StreamHandler):
+    """Writes to whatever ``sys.stdout`` is at the time of the record (so test captures can come and go)."""
+
+    @property
+    def stream(self) -> object:
+        return sys.stdout
+
+    @stream.setter
+    def stream(self, _value: object) -> None:
+        pass
+
+
 def setup_logging(level: str) -> None:
     """Plain lines on stdout (journald adds its own timestamps and levels)."""
-    handler = logging.StreamHandler(sys.stdout)
+    handler = _StdoutHandler()
     handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
     root = logging.getLogger()
     root.handlers[:] = [handler]

@@ -1,0 +1,77 @@
+"""The approach arm/abort command (MAV_CMD_USER_1) and the retry bookkeeping of the command protocol.
+
+MAVLink command protocol: a sender that gets no COMMAND_ACK resends the same COMMAND_LONG with
+``confirmation`` incremented. A receiver must treat those as one command: the first decides, the retries get
+the same answer again. ``RetryCache`` does that bookkeeping (pure; time is an argument).
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+__all__ = ["ApproachCommand", "CommandDecision", "CommandKey", "RetryCache"]
+
+# (source system, source component, command)
+CommandKey = tuple[int, int, int]
+
+
+@dataclass(frozen=True)
+class ApproachCommand:
+    """Arm (True) or abort (False) the approach, as received from a ground station."""
+
+    arm: bool
+    source_system: int
+    source_component: int
+    t_ns: int  # companion monotonic clock at receipt
+    signed: bool = False
+
+
+@dataclass(frozen=True)
+class CommandDecision:
+    result: int  # MAV_RESULT
+    reason: str | None = None
+
+
+_Entry = tuple[tuple[float, ...], int, int, CommandDecision]  # params, confirmation, t_ns, decision
+
+
+class RetryCache:
+    """Remembers the latest decision per (sender, command) so that repeats of it are answered identically.
+
+    A repeat is the same sender, command and parameters, and either a higher ``confirmation`` within
+    ``retry_window_s`` of the previous copy (a protocol retry), or the same ``confirmation`` within
+    ``duplicate_window_s`` (the network duplicated the datagram). Anything else is a new command: e.g. a new
+    ``companion gcs arm`` run, which starts again at confirmation 0, or arm after abort.
+    """
+
+    def __init__(self, retry_window_s: float = 3.0, duplicate_window_s: float = 0.5,
+                 max_entries: int = 32) -> None:
+        self._retry_ns = int(retry_window_s * 1e9)
+        self._dup_ns = int(duplicate_window_s * 1e9)
+        self._max = max_entries
+        self._entries: OrderedDict[CommandKey, _Entry] = OrderedDict()
+
+    def lookup(self, key: CommandKey, params: tuple[float, ...], confirmation: int,
+               now_ns: int) -> CommandDecision | None:
+        """The earlier decision if this is a repeat of the remembered command, else None."""
+        entry = self._entries.get(key)
+        if entry is None:
+            return None
+        old_params, conf, t_ns, decision = entry
+        if old_params != params:
+            return None
+        age_ns = now_ns - t_ns
+        retry = confirmation > conf and age_ns <= self._retry_ns
+        duplicate = confirmation == conf and age_ns <= self._dup_ns
+        if not (retry or duplicate):
+            return None
+        self._entries[key] = (params, max(conf, confirmation), now_ns, decision)
+        return decision
+
+    def remember(self, key: CommandKey, params: tuple[float, ...], confirmation: int, now_ns: int,
+                 decision: CommandDecision) -> None:
+        self._entries[key] = (params, confirmation, now_ns, decision)
+        self._entries.move_to_end(key)
+        while len(self._entries) > self._max:
+            self._entries.popitem(last=False)

@@ -1,0 +1,451 @@
+"""MavLink against the simulated vehicle and a ground-station client, over real loopback UDP."""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import os
+import random
+import socket
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from companion.config import MavlinkConfig
+from companion.domain import ApproachState, Setpoint
+from companion.mavlink import MavLink
+from companion.mavlink.codec import Codec
+from companion.mavlink.commands import ApproachCommand
+from companion.mavlink.gcs import GcsClient
+from companion.mavlink.px4 import AutoSubMode, MainMode, MavCmd, MavResult
+from companion.mavlink.signing import signing_timestamp_now
+from companion.sim.vehicle import KinematicVehicle, Target, VehicleEndpoint
+
+
+def run_async(fn: Callable[..., Awaitable[None]]) -> Callable[..., None]:
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> None:
+        asyncio.run(asyncio.wait_for(fn(*args, **kwargs), 20.0))
+    return wrapper
+
+
+async def wait_until(cond: Callable[[], bool], timeout_s: float = 2.0, step_s: float = 0.01) -> bool:
+    loop = asyncio.get_running_loop()
+    end = loop.time() + timeout_s
+    while loop.time() < end:
+        if cond():
+            return True
+        await asyncio.sleep(step_s)
+    return cond()
+
+
+def vehicle() -> KinematicVehicle:
+    return KinematicVehicle((0.0, 0.0, -10.0), 0.0)
+
+
+async def stream(link: MavLink, n: int, p: tuple[float, float, float] = (0.0, 0.0, -10.0),
+                 period_s: float = 0.05) -> None:
+    for _ in range(n):
+        await link.send_setpoint(Setpoint(0, p, 0.0))
+        await asyncio.sleep(period_s)
+
+
+def accept_all(cmd: ApproachCommand) -> tuple[int, str | None]:
+    return int(MavResult.ACCEPTED), None
+
+
+@run_async
+async def test_offboard_is_denied_without_a_setpoint_stream_and_accepted_with_one() -> None:
+    async with (
+        VehicleEndpoint(vehicle(), "udpin:127.0.0.1:0") as ep,
+        MavLink.from_url(f"udpout:127.0.0.1:{ep.local_port()}") as link,
+    ):
+        assert await wait_until(lambda: link.vehicle_state_latest() is not None)
+        assert await link.request_offboard(0.5) is False
+        assert ep.mode == (MainMode.POSCTL, 0)
+        await stream(link, 8)
+        assert await link.request_offboard(0.5) is True
+        assert ep.mode == (MainMode.OFFBOARD, 0)
+        assert await wait_until(lambda: (s := link.autopilot_status()) is not None and s.offboard)
+
+
+@run_async
+async def test_offboard_loss_falls_back_to_auto_loiter_after_one_second_of_sim_time() -> None:
+    ep = VehicleEndpoint(vehicle(), "udpin:127.0.0.1:0", lockstep=True)
+    async with ep, MavLink.from_url(f"udpout:127.0.0.1:{ep.local_port()}", clock=ep.now_ns) as link:
+        async def tick(n: int, send: bool) -> None:
+            for _ in range(n):
+                if send:
+                    await link.send_setpoint(Setpoint(0, (1.0, 0.0, -10.0), 0.0))
+                await asyncio.sleep(0.002)  # let the datagram arrive before sim time moves on
+                await ep.advance(0.05)
+        await tick(10, send=True)
+        assert await link.request_offboard(0.5)
+        await tick(19, send=False)  # 0.95 s of sim time without a setpoint: still offboard
+        assert ep.mode == (MainMode.OFFBOARD, 0)
+        await tick(2, send=False)
+        assert ep.mode == (MainMode.AUTO, AutoSubMode.LOITER)
+        assert ep.stats.offboard_losses == 1
+        await asyncio.sleep(0.01)
+        await ep.advance(1.0)  # the next heartbeat tells the companion
+        assert await wait_until(lambda: link.autopilot_status(ep.now_ns()).mode_name == "AUTO_LOITER")  # type: ignore[union-attr]
+
+
+@run_async
+async def test_pilot_mode_change_is_visible_in_the_autopilot_status() -> None:
+    async with (
+        VehicleEndpoint(vehicle(), "udpin:127.0.0.1:0") as ep,
+        MavLink.from_url(f"udpout:127.0.0.1:{ep.local_port()}") as link,
+    ):
+        await stream(link, 5)
+        assert await link.request_offboard(0.5)
+        ep.pilot_set_mode(int(MainMode.POSCTL))
+        assert await wait_until(lambda: (s := link.autopilot_status()) is not None and not s.offboard)
+        assert link.autopilot_status().mode_name == "POSCTL"  # type: ignore[union-attr]
+
+
+@run_async
+async def test_request_mode_hold_switches_the_vehicle_to_auto_loiter() -> None:
+    async with (
+        VehicleEndpoint(vehicle(), "udpin:127.0.0.1:0") as ep,
+        MavLink.from_url(f"udpout:127.0.0.1:{ep.local_port()}") as link,
+    ):
+        assert await link.request_mode(int(MainMode.AUTO), int(AutoSubMode.LOITER), 0.5)
+        assert ep.mode == (MainMode.AUTO, AutoSubMode.LOITER)
+
+
+@run_async
+async def test_request_offboard_returns_false_when_nothing_answers() -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as silent:
+        silent.bind(("127.0.0.1", 0))
+        port = silent.getsockname()[1]
+        async with MavLink.from_url(f"udpout:127.0.0.1:{port}") as link:
+            t0 = asyncio.get_running_loop().time()
+            assert await link.request_offboard(0.3) is False
+            assert asyncio.get_running_loop().time() - t0 < 0.6
+            # the command was resent with an incremented confirmation
+            silent.setblocking(False)
+            n = 0
+            with pytest.raises(BlockingIOError):
+                while True:
+                    silent.recv(1024)
+                    n += 1
+            assert n >= 2
+
+
+@run_async
+async def test_arm_and_abort_are_acknowledged_and_queued() -> None:
+    async with MavLink.from_url("udpin:127.0.0.1:0") as link:
+        link.set_command_handler(accept_all)
+        async with GcsClient(f"udpout:127.0.0.1:{link.local_port()}") as gcs:
+            out = await gcs.send_approach(True, timeout_s=0.5, retries=1)
+            assert out.result == MavResult.ACCEPTED and out.attempts == 1
+            cmd = link.commands.get_nowait()
+            assert cmd is not None and cmd.arm and cmd.source_system == 255 and cmd.source_component == 190
+            out = await gcs.send_approach(False, timeout_s=0.5, retries=1)
+            assert out.result == MavResult.ACCEPTED
+            cmd = link.commands.get_nowait()
+            assert cmd is not None and not cmd.arm
+
+
+@run_async
+async def test_denied_arm_carries_the_reason_in_a_statustext() -> None:
+    async with MavLink.from_url("udpin:127.0.0.1:0") as link:
+        link.set_command_handler(lambda cmd: (int(MavResult.DENIED), "no target"))
+        async with GcsClient(f"udpout:127.0.0.1:{link.local_port()}") as gcs:
+            out = await gcs.send_approach(True, timeout_s=0.5, retries=0)
+            assert out.result == MavResult.DENIED
+            assert out.reason is not None and "no target" in out.reason
+            assert link.commands.get_nowait() is None
+
+
+@run_async
+async def test_arm_from_a_system_not_in_gcs_system_ids_is_denied() -> None:
+    async with MavLink(MavlinkConfig(url="udpin:127.0.0.1:0", gcs_system_ids=(250,))) as link:
+        link.set_command_handler(accept_all)
+        async with GcsClient(f"udpout:127.0.0.1:{link.local_port()}", system_id=255) as gcs:
+            out = await gcs.send_approach(True, timeout_s=0.5, retries=0)
+            assert out.result == MavResult.DENIED
+        async with GcsClient(f"udpout:127.0.0.1:{link.local_port()}", system_id=250) as gcs:
+            out = await gcs.send_approach(True, timeout_s=0.5, retries=0)
+            assert out.result == MavResult.ACCEPTED
+
+
+@run_async
+async def test_without_a_handler_arming_is_temporarily_rejected() -> None:
+    async with (
+        MavLink.from_url("udpin:127.0.0.1:0") as link,
+        GcsClient(f"udpout:127.0.0.1:{link.local_port()}") as gcs,
+    ):
+        out = await gcs.send_approach(True, timeout_s=0.5, retries=0)
+        assert out.result == MavResult.TEMPORARILY_REJECTED
+
+
+def raw_sender(port: int, system_id: int = 255, component_id: int = 190, key: bytes | None = None,
+               ts: int = 0) -> tuple[socket.socket, Codec]:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.connect(("127.0.0.1", port))
+    s.settimeout(0.5)
+    return s, Codec(system_id, component_id, signing_key=key, signing_timestamp=ts)
+
+
+def recv_acks(s: socket.socket, codec: Codec, timeout_s: float = 0.3) -> list[int]:
+    s.settimeout(timeout_s)
+    out = []
+    try:
+        while True:
+            for f in codec.decode(s.recv(4096)):
+                if f.msg.get_type() == "COMMAND_ACK":
+                    out.append(int(f.msg.result))
+    except TimeoutError:
+        pass
+    return out
+
+
+@run_async
+async def test_commands_for_other_components_or_systems_are_ignored() -> None:
+    async with MavLink.from_url("udpin:127.0.0.1:0") as link:
+        link.set_command_handler(accept_all)
+        s, c = raw_sender(link.local_port())
+        with s:
+            s.send(c.command_long(1, 1, int(MavCmd.USER_1), 0, (1.0,)))  # the autopilot's component
+            s.send(c.command_long(2, 191, int(MavCmd.USER_1), 0, (1.0,)))  # another vehicle
+            s.send(c.command_long(1, 0, int(MavCmd.USER_1), 0, (1.0,)))  # broadcast component
+            acks = await asyncio.to_thread(recv_acks, s, c)
+            assert acks == []
+            assert link.stats.commands_ignored == 3 and link.commands.qsize() == 0
+
+
+@run_async
+async def test_other_commands_to_us_are_answered_unsupported() -> None:
+    async with MavLink.from_url("udpin:127.0.0.1:0") as link:
+        s, c = raw_sender(link.local_port())
+        with s:
+            s.send(c.command_long(1, 191, 400, 0, (1.0,)))
+            assert await asyncio.to_thread(recv_acks, s, c) == [MavResult.UNSUPPORTED]
+
+
+@run_async
+async def test_duplicate_retries_of_one_command_are_idempotent() -> None:
+    calls: list[ApproachCommand] = []
+
+    def handler(cmd: ApproachCommand) -> tuple[int, str | None]:
+        calls.append(cmd)
+        if len(calls) == 1:
+            return int(MavResult.ACCEPTED), None
+        return int(MavResult.DENIED), "already armed"
+
+    async with MavLink.from_url("udpin:127.0.0.1:0") as link:
+        link.set_command_handler(handler)
+        s, c = raw_sender(link.local_port())
+        with s:
+            for conf in (0, 0, 1, 2):  # a network duplicate, then two protocol retries
+                s.send(c.command_long(1, 191, int(MavCmd.USER_1), conf, (1.0,)))
+            acks = await asyncio.to_thread(recv_acks, s, c)
+            assert acks == [MavResult.ACCEPTED] * 4
+            assert len(calls) == 1 and link.commands.qsize() == 1
+            assert link.stats.command_repeats == 3
+            # a new arm (confirmation starts again at 0, after the duplicate window) is a new command
+            await asyncio.sleep(0.55)
+            s.send(c.command_long(1, 191, int(MavCmd.USER_1), 0, (1.0,)))
+            assert await asyncio.to_thread(recv_acks, s, c) == [MavResult.DENIED]
+            assert len(calls) == 2
+
+
+@run_async
+async def test_garbage_and_truncated_frames_do_not_break_the_link() -> None:
+    async with MavLink.from_url("udpin:127.0.0.1:0") as link:
+        link.set_command_handler(accept_all)
+        s, c = raw_sender(link.local_port())
+        with s:
+            good = c.command_long(1, 191, int(MavCmd.USER_1), 0, (1.0,))
+            corrupt = bytearray(c.command_long(1, 191, int(MavCmd.USER_1), 0, (1.0,)))
+            corrupt[-3] ^= 0xFF
+            rnd = random.Random(4)
+            s.send(rnd.randbytes(300))
+            s.send(b"\xfd\xff\x00\x00")  # a header that claims 255 bytes and stops
+            s.send(good[:-5])  # truncated
+            s.send(bytes(corrupt))  # bad CRC
+            s.send(b"\xfd\xfe\xfd" + rnd.randbytes(40) + good + b"\xfe\x09")  # good frame between garbage
+            acks = await asyncio.to_thread(recv_acks, s, c)
+            assert acks == [MavResult.ACCEPTED]
+            assert link.decode_stats["bad_frames"] >= 1
+
+
+@run_async
+async def test_heartbeat_loss_is_detected_within_the_timeout() -> None:
+    ep = VehicleEndpoint(vehicle(), "udpin:127.0.0.1:0", lockstep=True)
+    async with ep:
+        cfg = MavlinkConfig(url=f"udpout:127.0.0.1:{ep.local_port()}", heartbeat_timeout_s=1.5)
+        async with MavLink(cfg, clock=ep.now_ns) as link:
+            await asyncio.sleep(0.05)  # our heartbeat teaches the endpoint where we are
+            await ep.advance(1.0)
+            assert await wait_until(lambda: getattr(link.autopilot_status(), "landed_state", 0) == 2)
+            hb = link.autopilot_status()
+            assert hb is not None and hb.connected and hb.armed and hb.landed_state == 2
+            t_hb = hb.t_ns
+            await ep.close()  # the autopilot goes silent
+            assert link.autopilot_status(t_hb + 1_500_000_000).connected  # type: ignore[union-attr]
+            assert not link.autopilot_status(t_hb + 1_500_000_001).connected  # type: ignore[union-attr]
+
+
+@run_async
+async def test_our_heartbeat_carries_the_approach_state_as_custom_mode() -> None:
+    async with (
+        VehicleEndpoint(vehicle(), "udpin:127.0.0.1:0") as ep,
+        MavLink.from_url(f"udpout:127.0.0.1:{ep.local_port()}") as link,
+    ):
+        assert await wait_until(lambda: ep.companion_custom_mode == ApproachState.IDLE)
+        link.set_approach_state(ApproachState.POSITION_ADJUST)
+        assert await wait_until(lambda: ep.companion_custom_mode == ApproachState.POSITION_ADJUST)
+        await link.send_statustext("approach: POSITION_ADJUST")
+        await link.send_named_float("sleeve_x", 1.5)
+        assert await wait_until(lambda: any("POSITION_ADJUST" in t for *_, t in ep.texts_received))
+
+
+@run_async
+async def test_vehicle_state_follows_the_published_estimate_with_receipt_timestamps() -> None:
+    async with (
+        VehicleEndpoint(vehicle(), "udpin:127.0.0.1:0") as ep,
+        MavLink.from_url(f"udpout:127.0.0.1:{ep.local_port()}") as link,
+    ):
+        assert await wait_until(lambda: len(link._history) >= 5)
+        a, b = link._history._states[-2], link._history._states[-1]
+        assert 5e6 < b.t_ns - a.t_ns < 60e6  # ~50 Hz
+        mid = link.vehicle_state_at((a.t_ns + b.t_ns) // 2)
+        assert mid is not None and mid.p_ned_m[2] == pytest.approx(-10.0, abs=1e-3)
+        assert link.last_time_boot_ms is not None
+
+
+def write_key(tmp: Path, key: bytes, name: str = "key") -> Path:
+    p = tmp / name
+    p.write_bytes(key)
+    p.chmod(0o600)
+    return p
+
+
+@run_async
+async def test_signed_commands_are_accepted_and_unsigned_or_badly_signed_refused(tmp_path: Path) -> None:
+    key = bytes(range(32))
+    cfg = MavlinkConfig(url="udpin:127.0.0.1:0", signing_key_file=str(write_key(tmp_path, key)))
+    async with MavLink(cfg) as link:
+        link.set_command_handler(accept_all)
+        port = link.local_port()
+        async with GcsClient(f"udpout:127.0.0.1:{port}") as unsigned:
+            out = await unsigned.send_approach(True, timeout_s=0.2, retries=1)
+            assert out.result is None
+        async with GcsClient(f"udpout:127.0.0.1:{port}", signing_key=bytes(32)) as wrong:
+            out = await wrong.send_approach(True, timeout_s=0.2, retries=0)
+            assert out.result is None
+        assert link.decode_stats["rejected_signature"] >= 3
+        assert link.commands.qsize() == 0
+        async with GcsClient(f"udpout:127.0.0.1:{port}", signing_key=key) as signed:
+            out = await signed.send_approach(True, timeout_s=0.5, retries=0)
+            assert out.result == MavResult.ACCEPTED
+        cmd = link.commands.get_nowait()
+        assert cmd is not None and cmd.signed
+
+
+@run_async
+async def test_a_signed_command_with_a_stale_timestamp_is_refused(tmp_path: Path) -> None:
+    key = os.urandom(32)
+    cfg = MavlinkConfig(url="udpin:127.0.0.1:0", signing_key_file=str(write_key(tmp_path, key)))
+    async with MavLink(cfg) as link:
+        link.set_command_handler(accept_all)
+        s, c = raw_sender(link.local_port(), key=key, ts=signing_timestamp_now() - 100_000 * 120)  # 2 min old
+        with s:
+            s.send(c.command_long(1, 191, int(MavCmd.USER_1), 0, (1.0,)))
+            assert await asyncio.to_thread(recv_acks, s, c) == []
+
+
+@run_async
+async def test_a_replayed_signed_command_is_refused(tmp_path: Path) -> None:
+    key = os.urandom(32)
+    cfg = MavlinkConfig(url="udpin:127.0.0.1:0", signing_key_file=str(write_key(tmp_path, key)))
+    async with MavLink(cfg) as link:
+        link.set_command_handler(accept_all)
+        s, c = raw_sender(link.local_port(), key=key, ts=signing_timestamp_now())
+        with s:
+            frame = c.command_long(1, 191, int(MavCmd.USER_1), 0, (1.0,))
+            s.send(frame)
+            assert await asyncio.to_thread(recv_acks, s, c) == [MavResult.ACCEPTED]
+            s.send(frame)  # the same bytes again: old timestamp
+            assert await asyncio.to_thread(recv_acks, s, c) == []
+
+
+@run_async
+async def test_a_second_gcs_url_takes_commands_and_gets_our_heartbeat() -> None:
+    async with VehicleEndpoint(vehicle(), "udpin:127.0.0.1:0") as ep:
+        cfg = MavlinkConfig(url=f"udpout:127.0.0.1:{ep.local_port()}", gcs_url="udpin:127.0.0.1:0")
+        async with MavLink(cfg) as link:
+            link.set_command_handler(accept_all)
+            async with GcsClient(f"udpout:127.0.0.1:{link.local_port('gcs')}") as gcs:
+                out = await gcs.send_approach(True, timeout_s=0.5, retries=0)
+                assert out.result == MavResult.ACCEPTED
+                link.set_approach_state(ApproachState.HOVER_IDENTIFY)
+                assert await wait_until(lambda: gcs.companion is not None
+                                        and gcs.companion.state == ApproachState.HOVER_IDENTIFY)
+            assert await wait_until(lambda: link.autopilot_status() is not None, 1.5)
+
+
+@run_async
+async def test_a_ground_station_reaches_the_companion_through_the_vehicle_forwarding() -> None:
+    async with MavLink.from_url("udpin:127.0.0.1:0") as link:
+        link.set_command_handler(accept_all)
+        async with (
+            VehicleEndpoint(vehicle(), [f"udpout:127.0.0.1:{link.local_port()}", "udpin:127.0.0.1:0"]) as ep,
+            GcsClient(f"udpout:127.0.0.1:{ep.local_port(1)}") as gcs,
+        ):
+            await asyncio.sleep(0.05)
+            out = await gcs.send_approach(True, timeout_s=0.5, retries=2)
+            assert out.result == MavResult.ACCEPTED
+            assert ep.stats.forwarded > 0
+
+
+@run_async
+async def test_concurrent_mode_requests_both_get_the_answer_and_close_ends_a_pending_one() -> None:
+    async with VehicleEndpoint(vehicle(), "udpin:127.0.0.1:0") as ep:
+        async with MavLink.from_url(f"udpout:127.0.0.1:{ep.local_port()}") as link:
+            a, b = await asyncio.gather(link.request_mode(int(MainMode.POSCTL)),
+                                        link.request_mode(int(MainMode.POSCTL)))
+            assert a and b
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as silent:
+            silent.bind(("127.0.0.1", 0))
+            link2 = MavLink.from_url(f"udpout:127.0.0.1:{silent.getsockname()[1]}")
+            await link2.start()
+            pending = asyncio.create_task(link2.request_offboard(5.0))
+            await asyncio.sleep(0.05)
+            await link2.close()
+            assert await pending is False
+
+
+@run_async
+async def test_offboard_is_denied_when_the_stream_stopped_half_a_second_ago() -> None:
+    ep = VehicleEndpoint(vehicle(), "udpin:127.0.0.1:0", lockstep=True)
+    async with ep, MavLink.from_url(f"udpout:127.0.0.1:{ep.local_port()}", clock=ep.now_ns) as link:
+        for _ in range(10):
+            await link.send_setpoint(Setpoint(0, (0.0, 0.0, -10.0), 0.0))
+            await asyncio.sleep(0.002)
+            await ep.advance(0.05)
+        assert ep.stream_ok()
+        await ep.advance(0.55)
+        assert not ep.stream_ok()
+        assert await link.request_offboard(0.3) is False
+        assert ep.mode == (MainMode.POSCTL, 0)
+
+
+@run_async
+async def test_a_state_gets_the_attitude_sampled_with_its_position() -> None:
+    v = vehicle()
+    ep = VehicleEndpoint(v, "udpin:127.0.0.1:0", lockstep=True)
+    async with ep, MavLink.from_url(f"udpout:127.0.0.1:{ep.local_port()}", clock=ep.now_ns) as link:
+        await asyncio.sleep(0.05)
+        v.set_target(Target((0.0, 0.0, -10.0), 1.0))  # yaw, so the attitude changes every sample
+        for _ in range(20):
+            await ep.advance(0.02)
+            await asyncio.sleep(0.002)
+        s = link.vehicle_state_latest()
+        assert s is not None
+        assert s.yaw_rad == pytest.approx(v.truth().yaw_rad, abs=1e-6)
