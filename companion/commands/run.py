@@ -48,7 +48,7 @@ def make_source_factory(cfg: Config, link: Any) -> Any:
         return lambda: open_source(cfg.camera)
 
     from companion.camera.synthetic import SyntheticSource, intrinsics_from_config
-    from companion.sim.camera_faults import StallingSource
+    from companion.sim.camera_faults import stalling_factory
     from companion.sim.render import Renderer, SceneSpec
     from companion.sim.scenario import load_scenario
 
@@ -64,11 +64,10 @@ def make_source_factory(cfg: Config, link: Any) -> Any:
         return (start_p, start_q) if v is None else (v.p_ned_m, v.q_ned_frd)
 
     def factory() -> Any:
-        src = SyntheticSource.from_config(cfg.camera, pose_provider=pose, renderer=renderer)
-        if run.camera_stall_after_s is not None:
-            return StallingSource(src, run.camera_stall_after_s, run.camera_stall_duration_s)
-        return src
+        return SyntheticSource.from_config(cfg.camera, pose_provider=pose, renderer=renderer)
 
+    if run.camera_stall_after_s is not None:  # the scenario's camera fault injection
+        return stalling_factory(factory, run.camera_stall_after_s, run.camera_stall_duration_s)
     return factory
 
 

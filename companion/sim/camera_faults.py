@@ -4,23 +4,23 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 
 from companion.camera.base import BaseSource
 from companion.domain import CameraIntrinsics, RGBDFrame
 
-__all__ = ["StallingSource"]
+__all__ = ["StallingSource", "stalling_factory"]
 
 
 class StallingSource(BaseSource):
-    """Wraps a source; after ``after_s`` of delivering frames it goes silent for ``duration_s``, as a camera
-    whose USB link hangs does. The daemon's frame timeout sees it; on reconnect the stall starts over."""
+    """Wraps a source; it delivers nothing between ``stall_start`` and ``stall_end`` (monotonic seconds), as a
+    camera whose USB link hangs. The window is absolute, so reconnecting does not end the stall early."""
 
-    def __init__(self, inner: BaseSource, after_s: float, duration_s: float) -> None:
+    def __init__(self, inner: BaseSource, stall_start: float, stall_end: float) -> None:
         super().__init__()
         self.inner = inner
-        self.after_s = after_s
-        self.duration_s = duration_s
+        self.stall_start = stall_start
+        self.stall_end = stall_end
 
     async def _open(self) -> CameraIntrinsics:
         await self.inner.open()
@@ -30,14 +30,22 @@ class StallingSource(BaseSource):
         await self.inner.close()
 
     async def _frames(self) -> AsyncIterator[RGBDFrame]:
-        t0 = time.monotonic()
-        stalled = False
         async for frame in self.inner:
-            if not stalled and time.monotonic() - t0 >= self.after_s:
-                stalled = True
-                await asyncio.sleep(self.duration_s)
+            now = time.monotonic()
+            if self.stall_start <= now < self.stall_end:
+                await asyncio.sleep(self.stall_end - now)
+                continue  # the frame that was "in the cable" is lost
             yield frame
 
-    def __repr__(self) -> str:
-        return f"StallingSource({self.inner!r}, after_s={self.after_s}, duration_s={self.duration_s})"
 
+def stalling_factory(inner: Callable[[], BaseSource], after_s: float, duration_s: float
+                     ) -> Callable[[], BaseSource]:
+    """A source factory whose sources stall ``after_s`` after the first one was made, for ``duration_s``."""
+    t0: list[float] = []
+
+    def make() -> BaseSource:
+        if not t0:
+            t0.append(time.monotonic())
+        return StallingSource(inner(), t0[0] + after_s, t0[0] + after_s + duration_s)
+
+    return make

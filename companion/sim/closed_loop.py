@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.camera.base import BaseSource
 from companion.camera.synthetic import SyntheticSource
 from companion.config import Config
 from companion.daemon import Daemon
@@ -32,6 +33,7 @@ from companion.mavlink.gcs import GcsClient
 from companion.mavlink.link import MavLink
 from companion.pipeline import BoxDetector, Perception
 from companion.recorder import FlightRecorder
+from companion.sim.camera_faults import stalling_factory
 from companion.sim.oracle import OracleDetector, PoseLog
 from companion.sim.render import Renderer, SceneSpec
 from companion.sim.scenario import Run, Scenario
@@ -126,9 +128,13 @@ async def _run_one(run: Run, cfg: Config, detector: BoxDetector | str, record_pa
                                   seed=run.seed)
     assert not isinstance(detector, str)
 
-    def source_factory() -> SyntheticSource:
+    def camera() -> BaseSource:
         return SyntheticSource(renderer, poses, fps=float(cfg.camera.fps), R_body_cam=R_body_cam,
                                t_body_cam_m=tuple(cfg.camera.t_body_cam_m), paced=True)
+
+    source_factory = camera
+    if run.camera_stall_after_s is not None:
+        source_factory = stalling_factory(camera, run.camera_stall_after_s, run.camera_stall_duration_s)
 
     recorder = FlightRecorder(record_path, cfg) if record_path else None
     daemon = Daemon(cfg, source_factory=source_factory, link=link, perception=Perception(cfg, detector),
