@@ -109,6 +109,7 @@ class GuidanceConfig:
     max_speed_h_mps: float = _f(1.0, 0.05, 10.0)
     max_speed_v_mps: float = _f(0.5, 0.05, 5.0)
     max_yaw_rate_dps: float = _f(30.0, 1.0, 360.0)
+    final_descent_speed_mps: float = _f(0.2, 0.02, 5.0, doc="vertical speed limit of the altitude adjustment")
     offboard_warmup_s: float = _f(1.0, 0.1, 10.0, doc="stream this long before requesting OFFBOARD")
     offboard_accept_timeout_s: float = _f(3.0, 0.5, 30.0, doc="give up if OFFBOARD is not entered this soon")
     brake_mps2: float = _f(0.5, 0.05, 10.0, doc="planner deceleration near a waypoint")

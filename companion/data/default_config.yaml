@@ -47,6 +47,7 @@ guidance:
   max_speed_h_mps: 1.0
   max_speed_v_mps: 0.5
   max_yaw_rate_dps: 30.0
+  final_descent_speed_mps: 0.2
   offboard_warmup_s: 1.0
   offboard_accept_timeout_s: 3.0
   brake_mps2: 0.5

@@ -10,6 +10,8 @@ simply continues from where the command is, so the commanded pose never steps.
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -204,11 +206,15 @@ def _setpoint(pose: Pose, v: Vec3 | None, now_ns: int, reason: str, ff: bool) ->
     return Setpoint(now_ns, pose.p_ned_m, pose.yaw_rad, v if ff else None, reason)
 
 
-def _go(goal: Pose | None, ctx: SetpointContext, now_ns: int, cfg: GuidanceConfig, reason: str) -> Setpoint:
+def _go(goal: Pose | None, ctx: SetpointContext, now_ns: int, cfg: GuidanceConfig, reason: str,
+        final_descent: bool = False) -> Setpoint:
     start = ctx.last if ctx.last is not None else ctx.hold
     if goal is None:
         return _setpoint(start, (0.0, 0.0, 0.0), now_ns, f"{reason}: no goal, holding", ctx.feed_forward)
-    step = step_toward(start, goal, ctx.dt_s, Limits.from_config(cfg))
+    lim = Limits.from_config(cfg)
+    if final_descent:  # the last metre down to the sleeve is flown slowly: no overshoot toward the line
+        lim = dataclasses.replace(lim, speed_v_mps=min(lim.speed_v_mps, cfg.final_descent_speed_mps))
+    step = step_toward(start, goal, ctx.dt_s, lim)
     return _setpoint(step.pose, step.v_ned_mps, now_ns, reason, ctx.feed_forward)
 
 
@@ -232,7 +238,7 @@ def setpoint_for(state: ApproachState, ctx: SetpointContext, now_ns: int,
         case ApproachState.ALTITUDE_ADJUST:
             if ctx.target_lost:
                 return _hold(ctx, now_ns, "altitude-adjust: target lost, holding")
-            return _go(ctx.dock, ctx, now_ns, cfg, "altitude-adjust: down to dock height")
+            return _go(ctx.dock, ctx, now_ns, cfg, "altitude-adjust: down to dock height", final_descent=True)
         case ApproachState.HOLD:
             if ctx.target_lost:
                 return _hold(ctx, now_ns, "hold: target lost, holding")
