@@ -17,6 +17,7 @@ Topics (JSON messages unless noted):
 
 from __future__ import annotations
 
+import json
 import logging
 import queue
 import threading
@@ -24,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.camera.mcap_writer import FrameTopics, McapWriter
-from companion.config import Config
+from companion.config import Config, config_to_dict
 from companion.domain import RGBDFrame
 
 __all__ = ["TOPIC_PERCEPTION", "TOPIC_SETPOINT", "TOPIC_STATE", "TOPIC_TICK", "FlightRecorder"]
@@ -42,7 +43,11 @@ _STOP = object()
 class FlightRecorder:
     def __init__(self, path: str | Path, cfg: Config, *, queue_size: int = 256) -> None:
         self._writer = McapWriter(path)  # raises RecordingError (one line) if it cannot be created
-        self._writer.add_metadata("companion", {"source": cfg.camera.source, "scenario": cfg.camera.scenario})
+        self._writer.add_metadata("companion", {"source": cfg.camera.source, "scenario": cfg.camera.scenario,
+                                                "config": json.dumps(config_to_dict(cfg))})
+        if cfg.record.frame_decimation > 1:
+            log.warning("record.frame_decimation is %d: replay will not reproduce the estimates exactly "
+                        "(the tracker needs every processed frame)", cfg.record.frame_decimation)
         self._topics = FrameTopics.from_config(cfg.camera)
         self._compress = "png" if cfg.record.compress_color else None
         self._decimation = cfg.record.frame_decimation
@@ -94,6 +99,8 @@ class FlightRecorder:
         """Flush everything queued and finish the file (atomic rename). Returns the final path."""
         self._queue.put(_STOP)
         self._thread.join()
+        self._writer.add_metadata("companion.recorder", {"dropped": str(self.dropped),
+                                                         "frames_seen": str(self.frames_seen)})
         path = self._writer.close()
         if self.dropped:
             log.warning("recorder: %d records dropped (disk too slow)", self.dropped)

@@ -1,126 +1,231 @@
-"""``companion replay FILE``: read a recording (MCAP, RealSense .bag/.db3) and report its frames.
+"""``companion replay FILE``: re-run perception, tracking and guidance over a recording and report.
 
 The report: frame count, resolution, duration, mean rate, median frame period, gaps (frame intervals over
-1.5 median periods), colour/depth images that found no partner. A truncated MCAP file is read up to the
-damage; the report then says where it stopped and the command exits 1. Other bad input exits 2 (cli).
+1.5 median periods), colour/depth images that found no partner; then what perception found (detection rate,
+NED observations, mean inference time, the final estimate), where the vehicle states came from, and, for our
+own recordings, whether the recorded estimates and setpoints were reproduced; the replay speed.
+
+``--out`` writes an annotated MCAP for Foxglove, ``--report DIR`` PNG plots + summary.json, ``--json`` the
+summary. Detections: ``model`` (default; the shipped ONNX model, ``--model`` or ``detector.model``; without
+any model file the command says so and reports the frames only), ``recorded`` (the boxes our recording holds:
+re-runs localization, tracking and guidance on the recorded detections) or ``none``.
+
+A truncated MCAP file is replayed up to the damage, its outputs are written, one line says where it stopped
+and the command exits 1. Other bad input (not a recording, no camera topics, ...) exits 2 with one line (cli).
 """
 
 from __future__ import annotations
 
 import argparse
-import asyncio
-import itertools
 import json
-import statistics
 import sys
-from collections.abc import Sequence
-from contextlib import aclosing
-from dataclasses import asdict, dataclass, field
+import time
 from pathlib import Path
 from typing import Any
 
+from companion.camera import ros_msgs
 from companion.camera.base import open_recording
-from companion.camera.mcap_source import McapSource, RecordingTruncatedError
-from companion.config import load_config
-from companion.errors import RecordingError
+from companion.camera.mcap_source import McapSource, _scan_topics, check_mcap_file
+from companion.config import Config, load_config
+from companion.errors import CompanionError, RecordingError
+from companion.pipeline import BoxDetector
+from companion.replay import (  # FrameStats, Gap, frame_stats: kept importable from here
+    GAP_FACTOR,
+    Agreement,
+    FrameStats,  # noqa: F401
+    Gap,  # noqa: F401
+    RecordedBoxes,
+    ReplayResult,
+    SideChannels,
+    frame_count_hint,
+    frame_stats,  # noqa: F401
+    read_side_channels,
+    recorded_config,
+    replay,
+    summary,
+    write_report,
+)
 
-GAP_FACTOR = 1.5
-MAX_GAPS_LISTED = 20
-
-
-@dataclass(frozen=True)
-class Gap:
-    at_s: float  # time of the frame before the gap, from the first frame
-    gap_s: float
-
-
-@dataclass(frozen=True)
-class FrameStats:
-    frames: int
-    duration_s: float
-    rate_hz: float
-    median_period_s: float
-    max_period_s: float
-    n_gaps: int
-    gaps: tuple[Gap, ...] = field(default=())
-
-
-def frame_stats(t_ns: Sequence[int]) -> FrameStats:
-    """Timing statistics of frame stamps (in recording order)."""
-    n = len(t_ns)
-    if n < 2:
-        return FrameStats(n, 0.0, 0.0, 0.0, 0.0, 0)
-    dts = [(b - a) * 1e-9 for a, b in itertools.pairwise(t_ns)]
-    duration = (t_ns[-1] - t_ns[0]) * 1e-9
-    med = statistics.median(dts)
-    limit = GAP_FACTOR * med
-    gaps = [Gap((t_ns[i] - t_ns[0]) * 1e-9, dt) for i, dt in enumerate(dts) if med > 0 and dt > limit]
-    rate = (n - 1) / duration if duration > 0 else 0.0
-    return FrameStats(n, duration, rate, med, max(dts), len(gaps), tuple(gaps[:MAX_GAPS_LISTED]))
+DETECTIONS = ("model", "recorded", "none")
 
 
 def register(sub: Any) -> None:
-    p = sub.add_parser("replay", help="read a recording (MCAP, RealSense .bag/.db3) and report its frames")
+    p = sub.add_parser("replay", help="re-run perception and guidance over a recording (MCAP, RealSense "
+                                      ".bag/.db3): report, annotated MCAP, plots")
     p.add_argument("file", help="MCAP file or RealSense recording")
-    p.add_argument("--config", default=None, help="configuration file (camera topics, frame timeout)")
-    p.add_argument("--json", default=None, metavar="OUT", help="also write the report as JSON to OUT")
+    p.add_argument("--config", default=None,
+                   help="configuration file (default: the one stored in the recording, else the defaults)")
+    p.add_argument("--json", default=None, metavar="OUT", help="write the summary JSON to OUT")
+    p.add_argument("--out", default=None, metavar="ANNOTATED.mcap",
+                   help="write the frames with the detections, estimates and setpoints for Foxglove")
+    p.add_argument("--report", default=None, metavar="DIR", help="PNG plots and summary.json in DIR")
+    p.add_argument("--model", default=None, metavar="M.onnx",
+                   help="detector model (default: the shipped one)")
+    p.add_argument("--detections", choices=DETECTIONS, default="model",
+                   help="model: run the detector (default); recorded: the detections stored in our recording "
+                        "(re-runs localization, tracking and guidance on them); none: frames only")
+    p.add_argument("--frames", type=int, default=None, metavar="N", help="replay only the first N frames")
     p.set_defaults(func=run)
 
 
-async def _read(src: Any) -> tuple[list[int], str, RecordingTruncatedError | None, dict[str, Any]]:
-    stamps: list[int] = []
-    truncated: RecordingTruncatedError | None = None
-    async with src:
-        k = src.intrinsics
-        size = f"{k.width_px}x{k.height_px}"
-        intr = {"width_px": k.width_px, "height_px": k.height_px, "fx_px": k.fx_px, "fy_px": k.fy_px,
-                "cx_px": k.cx_px, "cy_px": k.cy_px, "distortion": list(k.distortion)}
-        try:
-            async with aclosing(src.__aiter__()) as it:
-                async for frame in it:
-                    stamps.append(frame.t_ns)
-        except RecordingTruncatedError as err:
-            truncated = err
-    return stamps, size, truncated, intr
+class _Progress:
+    """A one-line progress bar on stderr, only when stderr is a terminal."""
+
+    def __init__(self, total: int | None) -> None:
+        self.total = total
+        self.enabled = sys.stderr.isatty()
+        self.t0 = time.perf_counter()
+        self._last = 0.0
+        self._drawn = False
+
+    def __call__(self, done: int) -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if now - self._last < 0.1 and done != self.total:
+            return
+        self._last = now
+        fps = done / max(now - self.t0, 1e-9)
+        if self.total:
+            frac = min(1.0, done / self.total)
+            bar = "#" * round(30 * frac)
+            text = f"\rreplay [{bar:<30}] {done}/{self.total} frames {fps:6.1f} frames/s"
+        else:
+            text = f"\rreplay {done} frames {fps:6.1f} frames/s"
+        sys.stderr.write(text)
+        sys.stderr.flush()
+        self._drawn = True
+
+    def done(self) -> None:
+        if self._drawn:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
 
 
-def run(args: argparse.Namespace) -> int:
-    cfg = load_config(args.config)
-    path = Path(args.file)
-    src = open_recording(path, cfg.camera)
-    try:
-        stamps, size, truncated, intr = asyncio.run(_read(src))
-    except RecordingTruncatedError as err:  # damaged before the first frame: nothing to report
-        raise RecordingError(str(err)) from err
-    st = frame_stats(stamps)
-    kind = "mcap" if isinstance(src, McapSource) else "realsense"
-    report: dict[str, Any] = {"file": str(path), "kind": kind, "resolution": size, "intrinsics": intr,
-                              **asdict(st)}
-    if isinstance(src, McapSource):
-        assert src.resolved is not None
-        r = src.resolved
-        report["topics"] = {"color": r.color, "depth": r.depth, "info": r.info}
-        report["unpaired_color"] = src.dropped_color
-        report["unpaired_depth"] = src.dropped_depth
-    report["truncated"] = None if truncated is None else {
-        "at_byte": truncated.valid_bytes, "size_bytes": truncated.size_bytes, "reason": truncated.reason}
-    print(f"{path}: {kind}, {st.frames} frames {size}, {st.duration_s:.2f} s, {st.rate_hz:.2f} Hz "
-          f"(median period {st.median_period_s * 1e3:.1f} ms)")
+def _check_images(path: Path) -> None:
+    """A foreign MCAP (no camera images at all): one line naming the topics that are there. (A file cut off
+    before its camera topics appear is left to ``McapSource``, which says where it is truncated.)"""
+    topics, cut = _scan_topics(check_mcap_file(path))
+    if cut is None and not any(s in (ros_msgs.IMAGE, ros_msgs.COMPRESSED_IMAGE) for s in topics.values()):
+        listing = ", ".join(f"{t} ({s})" for t, s in sorted(topics.items())) or "none"
+        raise RecordingError(f"{path}: no camera images to replay (no {ros_msgs.IMAGE} or "
+                             f"{ros_msgs.COMPRESSED_IMAGE} topic); topics in the file: {listing}")
+
+
+def _detector(args: argparse.Namespace, cfg: Config, side: SideChannels,
+              notes: list[str]) -> tuple[BoxDetector | None, str]:
+    if args.detections == "none":
+        return None, "none"
+    if args.detections == "recorded":
+        if not side.own_recording:
+            raise CompanionError(f"{args.file}: no recorded detections (/companion/perception) to replay; "
+                                 "use --detections model")
+        return RecordedBoxes(side.perception), "recorded"
+    from companion.infer.detector import Detector, shipped_model_path
+
+    explicit = args.model or cfg.detector.model
+    if not explicit and not shipped_model_path().is_file():
+        notes.append(f"no detector model ({shipped_model_path()} not found; give --model M.onnx, or "
+                     "--detections recorded for our own recordings): frames report only")
+        return None, "none"
+    det = Detector(args.model, cfg.detector)
+    return det, f"model {det.model_path.name}"
+
+
+def _agreement(name: str, a: Agreement | None, unit: str) -> str | None:
+    if a is None:
+        return None
+    verdict = ("exact" if a.exact else f"NOT exact: {a.mismatches} differ, first at {a.first}" if a.mismatches
+               else "NOT exact")
+    return f"{name} {a.n} {unit} max |diff| {a.max_abs_diff:.3g} ({verdict})"
+
+
+def _print_report(r: ReplayResult, s: dict[str, Any], notes: list[str]) -> None:
+    st = r.stats
+    print(f"{r.path}: {r.kind}, {st.frames} frames {r.resolution}, {st.duration_s:.2f} s, "
+          f"{st.rate_hz:.2f} Hz (median period {st.median_period_s * 1e3:.1f} ms)")
     if st.n_gaps:
         longest = max(st.gaps, key=lambda g: g.gap_s)
         print(f"  gaps over {GAP_FACTOR:g}x the median period: {st.n_gaps} (longest {longest.gap_s:.3f} s "
               f"at {longest.at_s:.2f} s)")
     else:
         print("  no gaps")
-    if isinstance(src, McapSource) and (src.dropped_color or src.dropped_depth):
-        print(f"  unpaired images dropped: colour {src.dropped_color}, depth {src.dropped_depth}")
+    if r.unpaired is not None and any(r.unpaired):
+        print(f"  unpaired images dropped: colour {r.unpaired[0]}, depth {r.unpaired[1]}")
+    for note in notes:
+        print(f"  {note}")
+    if r.results:
+        n = len(r.results)
+        print(f"  detections ({r.detections}): {s['frames_with_detections']}/{n} frames "
+              f"({100.0 * s['detection_rate']:.1f} %), NED observations {s['frames_with_observation']}, "
+              f"mean inference {s['mean_infer_ms']:.1f} ms")
+        print(f"  vehicle states: {r.vehicle_source['kind']} ({r.vehicle_source['n']})")
+        e = s["final_estimate"]
+        if e is not None:
+            n_, e_, d_ = e["p_ned_m"]
+            conf = "confident" if e["confident"] else "not confident"
+            print(f"  final estimate: N {n_:.3f} E {e_:.3f} D {d_:.3f} m, yaw {e['yaw_deg']:.1f} deg "
+                  f"({conf}, {e['n_observations']} observations)")
+        else:
+            print("  final estimate: none")
+        if r.ticks:
+            print(f"  guidance replayed: {len(r.ticks)} ticks, final state {r.ticks[-1].state}")
+        parts = [p for p in (_agreement("estimates", r.reproduced["estimates"], "frames"),
+                             _agreement("setpoints", r.reproduced["setpoints"], "ticks")) if p]
+        if parts:
+            print("  reproduced: " + "; ".join(parts))
+    for note in r.notes:
+        print(f"  {note}")
+    print(f"  replay: {r.replay_fps:.1f} frames/s ({st.frames} frames in {r.wall_s:.2f} s)")
+    if r.annotated is not None:
+        print(f"  annotated: {r.annotated}")
+
+
+def run(args: argparse.Namespace) -> int:
+    path = Path(args.file)
+    cfg = load_config(args.config)
+    if args.frames is not None and args.frames < 1:
+        raise CompanionError(f"--frames: expected a positive count, got {args.frames}")
+    if args.report:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError as err:
+            raise CompanionError("--report needs matplotlib: pip install 'companion[plot]'") from err
+    src = open_recording(path, cfg.camera)  # says what is wrong with a file that is no recording
+    notes: list[str] = []
+    side = SideChannels()
+    if isinstance(src, McapSource):
+        _check_images(path)
+        side = read_side_channels(path, cfg)
+        if args.config is None:
+            stored = recorded_config(side)
+            if stored is not None:
+                cfg = stored
+                notes.append("configuration: the one stored in the recording")
+    detector, what = _detector(args, cfg, side, notes)
+    total = frame_count_hint(path, cfg) if isinstance(src, McapSource) else None
+    if args.frames is not None:
+        total = min(total, args.frames) if total is not None else args.frames
+    progress = _Progress(total)
+    try:
+        result = replay(path, cfg, detector, side=side, detections=what, out=args.out, progress=progress,
+                        max_frames=args.frames)
+    finally:
+        progress.done()
+    s = summary(result)
+    s["notes"] = notes + s["notes"]
+    _print_report(result, s, notes)
     if args.json:
         try:
-            Path(args.json).write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+            Path(args.json).write_text(json.dumps(s, indent=2) + "\n", encoding="utf-8")
         except OSError as err:
             raise RecordingError(f"{args.json}: cannot write: {err.strerror or err}") from err
-    if truncated is not None:
-        print(f"companion: warning: {path}: truncated at byte {truncated.valid_bytes} of "
-              f"{truncated.size_bytes} ({truncated.reason}); {st.frames} frames read", file=sys.stderr)
+    if args.report:
+        files = write_report(result, args.report, s)
+        print(f"  report: {len(files)} files in {args.report}")
+    t = result.truncated
+    if t is not None:
+        print(f"companion: warning: {path}: truncated at byte {t.valid_bytes} of {t.size_bytes} "
+              f"({t.reason}); {result.stats.frames} frames read", file=sys.stderr)
         return 1
     return 0
