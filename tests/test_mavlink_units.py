@@ -66,7 +66,7 @@ def test_type_masks_ignore_velocity_acceleration_and_yaw_rate_only() -> None:
 def test_urls_parse_and_bad_ones_raise_a_link_error_naming_the_url() -> None:
     assert str(parse_url("udp:0.0.0.0:14540")) == "udpin:0.0.0.0:14540"
     assert parse_url("udpout:127.0.0.1:14550").kind == "udpout"
-    for bad in ("udpin:127.0.0.1", "tcp:127.0.0.1:5760", "/dev/ttyACM0", "udpin:127.0.0.1:x",
+    for bad in ("udpin:127.0.0.1", "tcp:127.0.0.1", "serial:ttyACM0", "udpin:127.0.0.1:x",
                 "udpout:127.0.0.1:0", "foo:1.2.3.4:5"):
         with pytest.raises(LinkError, match="mavlink url"):
             parse_url(bad)

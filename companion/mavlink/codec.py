@@ -209,6 +209,7 @@ class Codec:
                         # not in the dialect: no CRC_EXTRA, so nothing proves this is a frame; skip it and
                         # resynchronise inside it (a real frame may hide behind a stray marker)
                         self.stats.unknown_frames += 1
+                        last_end = max(last_end, off + 1)
                         off, length = gen.send(1)
                         continue
                     skip = length

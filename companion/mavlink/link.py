@@ -6,7 +6,8 @@ One object serves the daemon:
   station; the optional *gcs* URL (``MavlinkConfig.gcs_url``) is a direct ground-station link that only
   carries commands, their acknowledgements and our telemetry (HEARTBEAT, STATUSTEXT, NAMED_VALUE_FLOAT).
   Autopilot messages are read from the main URL only; setpoints and mode requests go out on the main URL only.
-- received messages are decoded in the event loop's datagram callback; nothing there blocks.
+- URLs: ``udpin:``, ``udpout:``, ``tcp:``, ``tcpin:`` and serial devices (see ``transport``).
+- received messages are decoded in the event loop's receive callback; nothing there blocks.
 - time: every ``t_ns`` is the injectable ``clock()`` (default ``time.monotonic_ns``) read when the datagram
   arrived; PX4's ``time_boot_ms`` is kept as ``last_time_boot_ms`` but not used for ``VehicleState.t_ns``.
   A state's attitude is the ATTITUDE_QUATERNION with the same ``time_boot_ms`` when it follows at once (as
@@ -57,7 +58,7 @@ from companion.mavlink.px4 import (
     mode_name,
 )
 from companion.mavlink.signing import load_signing_key, signing_timestamp_now
-from companion.mavlink.transport import Addr, UdpTransport
+from companion.mavlink.transport import Addr, StreamDecoder, make_transport
 
 __all__ = ["ApproachCommand", "Clock", "CommandHandler", "CommandQueue", "LinkStats", "MavLink"]
 
@@ -127,16 +128,21 @@ class _Port:
     def __init__(self, role: str, url: str, codec: Codec, link: MavLink) -> None:
         self.role = role
         self.codec = codec
-        self.transport = UdpTransport(url, self._datagram, self._new_peer)
+        self.transport = make_transport(url, self._datagram, self._new_peer, baud=link.config.baud)
+        # TCP and serial deliver pieces of a byte stream: reassemble frames split across reads
+        self._stream = StreamDecoder(codec) if self.transport.stream else None
         self._link = link
 
     def _new_peer(self, addr: Addr) -> None:
+        if self._stream is not None:
+            self._stream.reset(addr)  # a new connection: drop a partial frame left by the old one
         # Introduce ourselves at once rather than at the next 1 Hz heartbeat.
         self.transport.send(self._link._heartbeat_frame(self.codec), addr)
 
     def _datagram(self, data: bytes, addr: Addr) -> None:
         now_ns = self._link._clock()
-        for frame in self.codec.decode(data):
+        frames = self._stream.feed(data, addr) if self._stream is not None else self.codec.decode(data)
+        for frame in frames:
             try:
                 self._link._handle(self, frame, addr, now_ns)
             except Exception:  # a bad field must never take the link down
@@ -225,7 +231,7 @@ class MavLink:
         await self.close()
 
     def local_port(self, role: str = "main") -> int:
-        """The bound UDP port of the main or gcs transport (for udpin with port 0)."""
+        """The local port of the main or gcs transport (udpin/tcpin with port 0); LinkError for serial."""
         for p in self._ports:
             if p.role == role:
                 return p.transport.local_port
