@@ -23,8 +23,8 @@ __all__ = [
     "quat_slerp",
     "quat_to_matrix",
     "rot_z",
-    "wrap_pi",
     "wrap_half_pi",
+    "wrap_pi",
     "yaw_from_quat",
 ]
 

@@ -8,6 +8,7 @@ camera rendering the scenario from the pose the vehicle reports. The test is the
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import signal
 import socket
@@ -48,10 +49,8 @@ class Notify:
         while time.monotonic() < deadline:
             if any(needle in m for m in self.messages):
                 return True
-            try:
+            with contextlib.suppress(TimeoutError):
                 self.messages.append(self.sock.recv(4096).decode())
-            except TimeoutError:
-                pass
         return any(needle in m for m in self.messages)
 
 

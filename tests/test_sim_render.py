@@ -11,12 +11,12 @@ import pytest
 from companion.domain import OrientedBox, normalize_angle_half_pi
 from companion.geometry import R_BODY_CAM_DOWN, camera_pose_ned, quat_from_euler
 from companion.sim.render import (
+    ConductorGeom,
     DepthModel,
     ImageEffects,
     Renderer,
     SceneSpec,
     SleeveGeom,
-    ConductorGeom,
     d455_intrinsics,
     random_scene,
 )

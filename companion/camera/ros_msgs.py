@@ -163,10 +163,7 @@ def compressed_msg(color_bgr: U8, fmt: str, t_ns: int, frame_id: str,
     if fmt not in COMPRESSED_FORMATS:
         raise RecordingError(f"unsupported compressed format {fmt!r} "
                              f"(supported: {', '.join(COMPRESSED_FORMATS)})")
-    if fmt == "jpeg":
-        params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
-    else:
-        params = [cv2.IMWRITE_PNG_COMPRESSION, 3]
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if fmt == "jpeg" else [cv2.IMWRITE_PNG_COMPRESSION, 3]
     ok, buf = cv2.imencode(".png" if fmt == "png" else ".jpg", np.ascontiguousarray(color_bgr), params)
     if not ok:  # pragma: no cover - opencv refuses only malformed arrays
         raise RecordingError(f"cannot encode colour {color_bgr.shape} as {fmt}")

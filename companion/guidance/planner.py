@@ -11,7 +11,6 @@ simply continues from where the command is, so the commanded pose never steps.
 from __future__ import annotations
 
 import dataclasses
-
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass

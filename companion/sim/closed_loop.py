@@ -121,16 +121,18 @@ async def _run_one(run: Run, cfg: Config, detector: BoxDetector | str, record_pa
     scene = SceneSpec.from_run(run)
     renderer = Renderer(scene, seed=run.seed)
     R_body_cam = np.asarray(cfg.camera.R_body_cam, dtype=np.float64)
+    tb = cfg.camera.t_body_cam_m
+    t_body_cam_m = (float(tb[0]), float(tb[1]), float(tb[2]))
 
     poses = PoseLog(vehicle.true_pose)
     if detector == ORACLE:
-        detector = OracleDetector(scene, poses, R_body_cam, tuple(cfg.camera.t_body_cam_m), noise_px=2.0,
+        detector = OracleDetector(scene, poses, R_body_cam, t_body_cam_m, noise_px=2.0,
                                   seed=run.seed)
     assert not isinstance(detector, str)
 
     def camera() -> BaseSource:
         return SyntheticSource(renderer, poses, fps=float(cfg.camera.fps), R_body_cam=R_body_cam,
-                               t_body_cam_m=tuple(cfg.camera.t_body_cam_m), paced=True)
+                               t_body_cam_m=t_body_cam_m, paced=True)
 
     source_factory = camera
     if run.camera_stall_after_s is not None:
@@ -186,10 +188,9 @@ async def _run_one(run: Run, cfg: Config, detector: BoxDetector | str, record_pa
             stop.set()
 
     try:
-        async with link:
-            async with asyncio.TaskGroup() as tg:
-                tg.create_task(monitor())
-                await daemon.run(stop)
+        async with link, asyncio.TaskGroup() as tg:
+            tg.create_task(monitor())
+            await daemon.run(stop)
     finally:
         await endpoint.close()
         if recorder is not None:

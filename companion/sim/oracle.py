@@ -74,7 +74,8 @@ class OracleDetector:
             if np.any(pc[:, 2] <= 0.1):
                 continue
             uv = np.stack([K.fx_px * pc[:, 0] / pc[:, 2] + K.cx_px, K.fy_px * pc[:, 1] / pc[:, 2] + K.cy_px], 1)
-            box = OrientedBox.from_min_area_rect(cv2.minAreaRect(uv.astype(np.float32)), score=0.99)
+            (c, wh, ang) = cv2.minAreaRect(uv.astype(np.float32))
+            box = OrientedBox.from_min_area_rect(((c[0], c[1]), (wh[0], wh[1]), ang), score=0.99)
             if not (0 <= box.cx_px < K.width_px and 0 <= box.cy_px < K.height_px):
                 continue
             if self.noise_px > 0:

@@ -446,7 +446,7 @@ class Renderer:
         # image effects
         color *= eff.exposure_gain
         if eff.blur_sigma_px > 0.05:
-            color = cv2.GaussianBlur(color, (0, 0), eff.blur_sigma_px)
+            color = np.asarray(cv2.GaussianBlur(color, (0, 0), eff.blur_sigma_px), dtype=np.float32)
         if eff.color_noise_sigma > 0:
             oy, ox = (int(v) for v in rng.integers(0, self._pad, 2))
             color += self._color_bank[oy:oy + H, ox:ox + W] * eff.color_noise_sigma
@@ -458,8 +458,8 @@ class Renderer:
         oy, ox = (int(v) for v in rng.integers(0, self._pad, 2))
         white = self._depth_bank[oy:oy + H, ox:ox + W]
         coarse = rng.standard_normal((H // 24 + 2, W // 24 + 2)).astype(np.float32)
-        smooth = cv2.resize(coarse, (W, H), interpolation=cv2.INTER_LINEAR)
-        smooth /= max(float(smooth.std()), 1e-6)
+        smooth = np.asarray(cv2.resize(coarse, (W, H), interpolation=cv2.INTER_LINEAR), dtype=np.float32)
+        smooth /= np.float32(max(float(smooth.std()), 1e-6))
         cf = dm.correlated_fraction
         noisy = z + sigma * (math.sqrt(1 - cf) * white + math.sqrt(cf) * smooth)
         u = rng.random((H, W), dtype=np.float32)

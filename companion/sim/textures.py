@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import numpy.typing as npt
-
-import cv2
 
 __all__ = ["GROUND_STYLES", "make_ground_texture"]
 
@@ -16,7 +15,8 @@ U8 = npt.NDArray[np.uint8]
 def _smooth_noise(rng: np.random.Generator, size: int, cells: int) -> npt.NDArray[np.float32]:
     """Value noise in [-1, 1]: a coarse random grid upsampled with cubic interpolation."""
     coarse = rng.uniform(-1.0, 1.0, (cells, cells)).astype(np.float32)
-    return cv2.resize(coarse, (size, size), interpolation=cv2.INTER_CUBIC)
+    out = np.asarray(cv2.resize(coarse, (size, size), interpolation=cv2.INTER_CUBIC), dtype=np.float32)
+    return out
 
 
 def _farmland(rng: np.random.Generator, size: int) -> U8:

@@ -146,10 +146,7 @@ def step_dynamics(s: VehicleTruth, target: Target, lim: VehicleLimits, wind_mps:
     v = np.asarray(s.v_ned_mps)
     integ = np.asarray(s.integral)
     v_ff = np.asarray(target.v_ned_mps, dtype=np.float64)
-    if target.p_ned_m is not None:
-        v_cmd = lim.position_gain_per_s * (np.asarray(target.p_ned_m) - p) + v_ff
-    else:
-        v_cmd = v_ff
+    v_cmd = lim.position_gain_per_s * (np.asarray(target.p_ned_m) - p) + v_ff if target.p_ned_m is not None else v_ff
     v_cmd = _clamp_hv(v_cmd, lim.max_speed_h_mps, lim.max_speed_v_mps)
     err_v = v_cmd - v
     a_raw = err_v / lim.velocity_tau_s + lim.velocity_integral_per_s * integ / lim.velocity_tau_s
