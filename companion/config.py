@@ -81,9 +81,9 @@ class DetectorConfig:
 @dataclass(frozen=True)
 class LocalizationConfig:
     roi_margin_px: float = _f(6.0, 0.0, 200.0, doc="delta of paper eq. 8, pixels")
-    roi_margin_frac: float = _f(0.15, 0.0, 2.0, doc="extra margin as a fraction of the box width")
+    roi_margin_frac: float = _f(0.15, 0.0, 2.0, doc="extra margin as a fraction of the box length (long side)")
     kmeans_k: int = _f(3, 1, 8)
-    kmeans_iters: int = _f(12, 1, 100)
+    kmeans_iters: int = _f(12, 1, 100, doc="iterations of the Lloyd variant (the default 1-D k-means is exact)")
     min_cluster_px: int = _f(20, 1, 100000)
     min_depth_samples: int = _f(5, 1, 10000)
     max_depth_m: float = _f(10.0, 0.5, 100.0)

@@ -211,6 +211,8 @@ class Daemon:
         out = self.guidance.tick(inputs, now)
         self._last_tick_wall = time.monotonic()
         self.stats.ticks += 1
+        if self.stats.ticks % 200 == 0:
+            self.stats.keep_last()  # bounded memory however long the daemon runs
         if out.transition.reason or out.state is not before:
             self._on_transition(now, before, out.state, out.transition.reason)
         for note in out.notes:
@@ -276,15 +278,33 @@ class Daemon:
         from companion.systemd import watchdog_interval_s
 
         interval_s = watchdog_interval_s() or 1.0
+        next_stats = time.monotonic() + 60.0
         while True:
             await asyncio.sleep(interval_s)
             now = time.monotonic()
+            if now >= next_stats:
+                next_stats = now + 60.0
+                self._log_stats()
             alive = now - self._last_tick_wall < 1.0 and now - self._last_camera_wall < 10.0
             if alive:
                 self.notifier.watchdog()
             else:
                 log.warning("watchdog withheld: guidance tick %.1f s ago, camera %.1f s ago",
                             now - self._last_tick_wall, now - self._last_camera_wall)
+
+    def _log_stats(self) -> None:
+        import numpy as np
+
+        st = self.stats
+        f2s = np.asarray(st.frame_to_setpoint_ms[-1200:])
+        inf = np.asarray(st.infer_ms[-1200:])
+        log.info("stats: state %s, frames %d, processed %d, dropped %d, inference p50 %.1f ms, "
+                 "frame-to-setpoint p50 %.0f ms p99 %.0f ms, setpoints %d, camera restarts %d, crashes %d",
+                 self.guidance.state.name, st.frames, st.frames_processed, st.frames_dropped,
+                 float(np.median(inf)) if inf.size else float("nan"),
+                 float(np.percentile(f2s, 50)) if f2s.size else float("nan"),
+                 float(np.percentile(f2s, 99)) if f2s.size else float("nan"),
+                 st.setpoints, st.camera_restarts, st.task_crashes)
 
     def _spawn(self, aw: Awaitable[Any]) -> None:
         assert self._tg is not None

@@ -58,6 +58,7 @@ class RunResult:
     frames_processed: int
     detector_fps: float
     setpoint_rate_hz: float
+    setpoint_jitter_p99_ms: float | None
     mean_infer_ms: float
     frame_to_setpoint_ms_p50: float | None
     frame_to_setpoint_ms_p99: float | None
@@ -215,6 +216,8 @@ async def _run_one(run: Run, cfg: Config, detector: BoxDetector | str, record_pa
         sim_time_s=dur, frames=st.frames, frames_processed=st.frames_processed,
         detector_fps=st.frames_processed / max(dur, 1e-6),
         setpoint_rate_hz=float(1.0 / ticks.mean()) if ticks.size else 0.0,
+        setpoint_jitter_p99_ms=float(np.percentile(np.abs(ticks - 1.0 / cfg.guidance.rate_hz), 99) * 1e3)
+        if ticks.size else None,
         mean_infer_ms=float(np.mean(st.infer_ms)) if st.infer_ms else 0.0,
         frame_to_setpoint_ms_p50=float(np.percentile(f2s, 50)) if f2s.size else None,
         frame_to_setpoint_ms_p99=float(np.percentile(f2s, 99)) if f2s.size else None,

@@ -1,0 +1,149 @@
+"""Pixel + depth -> camera -> body -> local NED (paper section 3.2, eq. 12-13), and one observation per frame.
+
+- camera: OpenCV optical frame; a pixel (u, v) with depth Z (along the optical axis) is
+  ``Z * ((u - cx) / fx, (v - cy) / fy, 1)`` after undistorting (u, v) when the intrinsics carry distortion;
+- body (FRD): ``p_body = R_body_cam @ p_cam + t_body_cam_m`` (CameraConfig);
+- NED: ``p_ned = R(q_ned_frd) @ p_body + p_ned_m`` (VehicleState at the frame time).
+
+The sleeve's axis direction in NED comes from the fine box's two axis end points: their viewing rays are
+intersected with the horizontal plane through the sleeve centre (a sleeve in service is horizontal, paper
+section 3.2), which stays right however the camera is tilted; when a ray is nearly parallel to that plane the
+end points are back-projected at the centre depth instead. The yaw is the heading of that direction modulo pi.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from companion.config import Config
+from companion.domain import CameraIntrinsics, OrientedBox, RGBDFrame, SleeveObservation, Vec3, VehicleState
+from companion.geometry import quat_slerp, quat_to_matrix, wrap_half_pi
+from companion.localize.distance import metres_per_px, sleeve_distance
+from companion.localize.refine import refine_box
+
+__all__ = [
+    "axis_yaw_ned",
+    "camera_to_ned",
+    "interpolate_vehicle_state",
+    "normalized_ray",
+    "observe",
+    "pixel_to_camera",
+]
+
+F64 = npt.NDArray[np.float64]
+
+
+def normalized_ray(intrinsics: CameraIntrinsics, u_px: float, v_px: float) -> F64:
+    """The camera-frame direction (x, y, 1) through pixel (u, v), undistorted when there is distortion."""
+    if intrinsics.distortion and any(abs(c) > 0.0 for c in intrinsics.distortion):
+        pts = np.array([[[u_px, v_px]]], dtype=np.float64)
+        dist = np.asarray(intrinsics.distortion, dtype=np.float64)
+        und = cv2.undistortPoints(pts, intrinsics.matrix(), dist)
+        x, y = float(und[0, 0, 0]), float(und[0, 0, 1])
+    else:
+        x = (u_px - intrinsics.cx_px) / intrinsics.fx_px
+        y = (v_px - intrinsics.cy_px) / intrinsics.fy_px
+    return np.array([x, y, 1.0])
+
+
+def pixel_to_camera(intrinsics: CameraIntrinsics, u_px: float, v_px: float, depth_m: float) -> F64:
+    """The camera-frame point at pixel (u, v) with depth Z = ``depth_m`` along the optical axis."""
+    return depth_m * normalized_ray(intrinsics, u_px, v_px)
+
+
+def camera_to_ned(p_cam_m: npt.ArrayLike, R_body_cam: npt.ArrayLike, t_body_cam_m: npt.ArrayLike,
+                  state: VehicleState) -> F64:
+    """A camera-frame point into local NED through the mount and the vehicle pose."""
+    p_body = np.asarray(R_body_cam, dtype=np.float64) @ np.asarray(p_cam_m, dtype=np.float64)
+    p_body = p_body + np.asarray(t_body_cam_m, dtype=np.float64)
+    return quat_to_matrix(state.q_ned_frd) @ p_body + np.asarray(state.p_ned_m, dtype=np.float64)
+
+
+def _camera_pose(R_body_cam: npt.ArrayLike, t_body_cam_m: npt.ArrayLike, state: VehicleState
+                 ) -> tuple[F64, F64]:
+    R_ned_body = quat_to_matrix(state.q_ned_frd)
+    R_ned_cam = R_ned_body @ np.asarray(R_body_cam, dtype=np.float64)
+    o = R_ned_body @ np.asarray(t_body_cam_m, dtype=np.float64) + np.asarray(state.p_ned_m, dtype=np.float64)
+    return R_ned_cam, o
+
+
+def axis_yaw_ned(intrinsics: CameraIntrinsics, box: OrientedBox, centre_cam_m: F64, R_ned_cam: F64,
+                 o_ned_m: F64) -> tuple[float, float]:
+    """(yaw_rad modulo pi in [-pi/2, pi/2), length_m) of the sleeve axis from the box's axis end points."""
+    centre_ned = R_ned_cam @ centre_cam_m + o_ned_m
+    ends = []
+    for u, v in box.axis_endpoints_px():
+        d = R_ned_cam @ normalized_ray(intrinsics, u, v)
+        if abs(d[2]) > 0.1 * float(np.linalg.norm(d)):
+            s = (centre_ned[2] - o_ned_m[2]) / d[2]
+            if s > 0:
+                ends.append(o_ned_m + s * d)
+                continue
+        ends.append(R_ned_cam @ (float(centre_cam_m[2]) * normalized_ray(intrinsics, u, v)) + o_ned_m)
+    e = ends[1] - ends[0]
+    yaw = wrap_half_pi(math.atan2(float(e[1]), float(e[0])))
+    return yaw, float(np.linalg.norm(e))
+
+
+def observe(frame: RGBDFrame, box: OrientedBox, vehicle_state: VehicleState, cfg: Config
+            ) -> SleeveObservation | None:
+    """One frame's sleeve observation in local NED from a coarse detector box; None when there is no usable
+    depth at the sleeve or its measured size is implausible (outside half / 1.5x the configured ranges)."""
+    loc = cfg.localization
+    intr = frame.intrinsics
+    ref = refine_box(frame.depth_m, box, loc)
+    dist = sleeve_distance(frame.depth_m, ref.box, intr, loc)
+    if dist is None:
+        return None
+    R_body_cam = np.asarray(cfg.camera.R_body_cam, dtype=np.float64)
+    t_body_cam = np.asarray(cfg.camera.t_body_cam_m, dtype=np.float64)
+    fine = ref.box
+    p_cam = pixel_to_camera(intr, fine.cx_px, fine.cy_px, dist.distance_m)
+    R_ned_cam, o = _camera_pose(R_body_cam, t_body_cam, vehicle_state)
+    p_ned = R_ned_cam @ p_cam + o
+    yaw, length_m = axis_yaw_ned(intr, fine, p_cam, R_ned_cam, o)
+    diameter_m = fine.width_px * metres_per_px(intr, dist.distance_m, -math.sin(fine.angle_rad),
+                                               math.cos(fine.angle_rad))
+    lo_l, hi_l = loc.expected_length_m
+    lo_d, hi_d = loc.expected_diameter_m
+    if not (0.5 * lo_l <= length_m <= 1.5 * hi_l and 0.5 * lo_d <= diameter_m <= 1.5 * hi_d):
+        return None
+    p: Vec3 = (float(p_ned[0]), float(p_ned[1]), float(p_ned[2]))
+    return SleeveObservation(
+        t_ns=frame.t_ns, p_ned_m=p, yaw_rad=yaw, length_m=length_m, diameter_m=diameter_m,
+        distance_m=dist.distance_m, box_coarse=box, box_fine=fine, refined=ref.refined,
+        n_depth_samples=dist.n_samples, depth_spread_m=dist.spread_m, score=box.score,
+    )
+
+
+def interpolate_vehicle_state(states: Sequence[VehicleState], t_ns: int, max_extrapolate_ns: int = 50_000_000
+                              ) -> VehicleState | None:
+    """The vehicle state at ``t_ns`` from states sorted by time: position and velocity linear, attitude slerp.
+
+    Outside the span of ``states`` the nearest end is used when it is at most ``max_extrapolate_ns`` away;
+    otherwise (or with no states) None.
+    """
+    if not states:
+        return None
+    times = [s.t_ns for s in states]
+    i = bisect.bisect_left(times, t_ns)
+    if i < len(times) and times[i] == t_ns:
+        return states[i]
+    if i == 0:
+        return states[0] if times[0] - t_ns <= max_extrapolate_ns else None
+    if i == len(times):
+        return states[-1] if t_ns - times[-1] <= max_extrapolate_ns else None
+    a, b = states[i - 1], states[i]
+    f = (t_ns - a.t_ns) / (b.t_ns - a.t_ns)
+
+    def lerp(x: Vec3, y: Vec3) -> Vec3:
+        return (x[0] + f * (y[0] - x[0]), x[1] + f * (y[1] - x[1]), x[2] + f * (y[2] - x[2]))
+
+    return VehicleState(t_ns, lerp(a.p_ned_m, b.p_ned_m), lerp(a.v_ned_mps, b.v_ned_mps),
+                        quat_slerp(a.q_ned_frd, b.q_ned_frd, f))

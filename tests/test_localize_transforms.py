@@ -1,0 +1,159 @@
+"""Pixel -> camera -> body -> NED against hand-computed cases, state interpolation, eq. 11, observe()."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.config import Config, LocalizationConfig
+from companion.domain import CameraIntrinsics, OrientedBox, VehicleState
+from companion.geometry import R_BODY_CAM_DOWN, camera_pose_ned, quat_from_euler
+from companion.localize.distance import sleeve_distance
+from companion.localize.transforms import (
+    axis_yaw_ned,
+    camera_to_ned,
+    interpolate_vehicle_state,
+    observe,
+    pixel_to_camera,
+)
+
+K = CameraIntrinsics(640, 480, 400.0, 400.0, 320.0, 240.0)
+
+
+def to_ned(p_cam: list[float], state: VehicleState) -> np.ndarray:
+    return camera_to_ned(p_cam, R_BODY_CAM_DOWN, (0.0, 0.0, 0.0), state)
+LOC = LocalizationConfig()
+
+
+def test_pixel_to_camera_scales_the_normalised_ray_by_the_depth() -> None:
+    p = pixel_to_camera(K, 420.0, 140.0, 2.0)  # 100 px right, 100 px up
+    assert p == pytest.approx([0.5, -0.5, 2.0])
+    assert pixel_to_camera(K, 320.0, 240.0, 3.0) == pytest.approx([0.0, 0.0, 3.0])
+
+
+def test_camera_looking_down_from_a_level_vehicle_facing_north() -> None:
+    state = VehicleState(0, (10.0, 20.0, -5.0))
+    # 2 m below the camera at the image centre: straight down
+    assert to_ned([0.0, 0.0, 2.0], state) == pytest.approx([10.0, 20.0, -3.0])
+    # image right (camera +x) is the right wing (east when facing north); image up (camera -y) is the nose
+    assert to_ned([1.0, 0.0, 2.0], state) == pytest.approx([10.0, 21.0, -3.0])
+    assert to_ned([0.0, -1.0, 2.0], state) == pytest.approx([11.0, 20.0, -3.0])
+
+
+def test_yawed_vehicle_rotates_the_offsets_about_down() -> None:
+    state = VehicleState(0, (0.0, 0.0, -5.0), q_ned_frd=quat_from_euler(0.0, 0.0, math.pi / 2))  # facing east
+    # the nose (image up) now points east, the right wing south
+    assert to_ned([0.0, -1.0, 2.0], state) == pytest.approx([0.0, 1.0, -3.0])
+    assert to_ned([1.0, 0.0, 2.0], state) == pytest.approx([-1.0, 0.0, -3.0])
+
+
+def test_pitched_vehicle_tilts_the_camera_and_the_mount_offset_rotates_with_it() -> None:
+    # pitch up 30 deg (nose up): the belly, and a camera looking "down" in the body, turn forward
+    th = math.radians(30.0)
+    state = VehicleState(0, (0.0, 0.0, -10.0), q_ned_frd=quat_from_euler(0.0, th, 0.0))
+    p = camera_to_ned([0.0, 0.0, 2.0], R_BODY_CAM_DOWN, (0, 0, 0), state)
+    assert p == pytest.approx([2.0 * math.sin(th), 0.0, -10.0 + 2.0 * math.cos(th)])
+    # a camera 0.1 m ahead of the body origin (body +x): the mount offset pitches up too
+    p2 = camera_to_ned([0.0, 0.0, 0.0], R_BODY_CAM_DOWN, (0.1, 0.0, 0.0), state)
+    assert p2 == pytest.approx([0.1 * math.cos(th), 0.0, -10.0 - 0.1 * math.sin(th)])
+
+
+def test_axis_yaw_of_a_horizontal_sleeve_seen_by_a_tilted_camera() -> None:
+    # sleeve 3 m below, yaw 30 deg, vehicle rolled 10 deg, yawed 70 deg: project its ends, recover the yaw
+    q = quat_from_euler(math.radians(10), math.radians(-5), math.radians(70))
+    R_ned_cam, o = camera_pose_ned((0.0, 0.0, -3.0), q, R_BODY_CAM_DOWN, (0.0, 0.0, 0.0))
+    yaw = math.radians(30.0)
+    c = np.array([0.2, -0.1, 0.0])
+    a = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    uv = []
+    for p in (c - 0.3 * a, c + 0.3 * a, c):
+        pc = R_ned_cam.T @ (p - o)
+        uv.append((K.fx_px * pc[0] / pc[2] + K.cx_px, K.fy_px * pc[1] / pc[2] + K.cy_px, pc[2]))
+    (u1, v1, _), (u2, v2, _), (uc, vc, zc) = uv
+    box = OrientedBox.from_sides(uc, vc, math.hypot(u2 - u1, v2 - v1), 5.0, math.atan2(v2 - v1, u2 - u1))
+    got, length = axis_yaw_ned(K, box, pixel_to_camera(K, uc, vc, zc), R_ned_cam, o)
+    assert math.degrees(got) == pytest.approx(30.0, abs=0.3)
+    assert length == pytest.approx(0.6, abs=0.01)
+
+
+def test_yaw_is_reported_modulo_pi_in_the_half_open_range() -> None:
+    R_ned_cam, o = camera_pose_ned((0.0, 0.0, -3.0), (1.0, 0.0, 0.0, 0.0), R_BODY_CAM_DOWN, (0.0, 0.0, 0.0))
+    # image x (camera +x) is east: an image-horizontal sleeve has yaw 90 deg == -90 deg
+    box = OrientedBox(320.0, 240.0, 100.0, 6.0, 0.0)
+    yaw, _ = axis_yaw_ned(K, box, np.array([0.0, 0.0, 3.0]), R_ned_cam, o)
+    assert yaw == pytest.approx(-math.pi / 2)
+    box2 = OrientedBox(320.0, 240.0, 100.0, 6.0, -math.pi / 2 + 0.01)  # image-vertical, slightly turned
+    yaw2, _ = axis_yaw_ned(K, box2, np.array([0.0, 0.0, 3.0]), R_ned_cam, o)
+    assert -math.pi / 2 <= yaw2 < math.pi / 2
+    assert abs(yaw2) == pytest.approx(0.01, abs=1e-3)
+
+
+def test_interpolate_vehicle_state_is_linear_in_position_and_slerps_attitude() -> None:
+    a = VehicleState(1_000_000_000, (0.0, 0.0, -5.0), (1.0, 0.0, 0.0), quat_from_euler(0.0, 0.0, 0.0))
+    q20 = quat_from_euler(0.0, 0.0, math.radians(20))
+    b = VehicleState(1_100_000_000, (1.0, 2.0, -6.0), (3.0, 0.0, 0.0), q20)
+    m = interpolate_vehicle_state([a, b], 1_025_000_000)
+    assert m is not None
+    assert m.p_ned_m == pytest.approx((0.25, 0.5, -5.25))
+    assert m.v_ned_mps == pytest.approx((1.5, 0.0, 0.0))
+    assert math.degrees(m.yaw_rad) == pytest.approx(5.0)
+    assert interpolate_vehicle_state([a, b], 1_100_000_000) is b
+    assert interpolate_vehicle_state([a, b], 1_120_000_000) is b  # within 50 ms: nearest end
+    assert interpolate_vehicle_state([a, b], 1_200_000_000) is None
+    assert interpolate_vehicle_state([], 0) is None
+
+
+def test_distance_adds_the_radius_to_the_surface_depth() -> None:
+    depth = np.zeros((480, 640), np.float32)
+    box = OrientedBox(320.0, 240.0, 200.0, 16.0, 0.0)  # 16 px wide at 2 m with f=400: diameter 8 cm
+    depth[232:249, 220:421] = 2.0
+    d = sleeve_distance(depth, box, K, LOC)
+    assert d is not None
+    assert d.surface_depth_m == pytest.approx(2.0)
+    assert d.radius_m == pytest.approx(0.04, abs=1e-3)
+    # central samples see the top of the cylinder (+R), lateral ones less (sqrt(R^2 - u^2))
+    assert 2.035 < d.distance_m <= 2.04 + 1e-6
+    assert d.n_samples >= 5 * LOC.min_depth_samples // 5
+
+
+def test_distance_drops_outliers_and_returns_none_without_enough_samples() -> None:
+    rng = np.random.default_rng(0)
+    depth = np.full((480, 640), 3.0, np.float32) + rng.normal(0, 0.003, (480, 640)).astype(np.float32)
+    depth[240, 318:323] = 9.0  # a few wild pixels on the axis
+    box = OrientedBox(320.0, 240.0, 120.0, 8.0, 0.3)
+    d = sleeve_distance(depth, box, K, LOC, correct_radius=False)
+    assert d is not None and d.distance_m == pytest.approx(3.0, abs=0.005)
+    assert d.spread_m < 0.01
+    holes = np.zeros_like(depth)
+    holes[240, 320] = 3.0
+    assert sleeve_distance(holes, box, K, LOC) is None
+
+
+def test_observe_on_a_rendered_frame_recovers_the_sleeve_in_ned() -> None:
+    from companion.sim.render import ConductorGeom, Renderer, SceneSpec, SleeveGeom, d455_intrinsics
+
+    p_sleeve = (3.0, -2.0, -11.0)
+    yaw = math.radians(40.0)
+    scene = SceneSpec((SleeveGeom(p_sleeve, yaw, 0.6, 0.06),), (ConductorGeom(p_sleeve, yaw, 0.03),))
+    r = Renderer(scene, d455_intrinsics(), seed=1)
+    q = quat_from_euler(math.radians(4), math.radians(-6), math.radians(100))
+    cfg = Config()
+    R_body_cam = np.asarray(cfg.camera.R_body_cam)
+    p_vehicle = (3.3, -2.2, -13.5)
+    R_ned_cam, o = camera_pose_ned(p_vehicle, q, R_body_cam, cfg.camera.t_body_cam_m)
+    res = r.render(R_ned_cam, o, t_ns=5, seq=0)
+    truth = res.truth[0].box
+    assert truth is not None
+    coarse = OrientedBox.from_sides(truth.cx_px + 3, truth.cy_px - 2, truth.length_px * 0.9,
+                                    truth.width_px * 1.2, truth.angle_rad + math.radians(5), 0.9)
+    obs = observe(res.frame, coarse, VehicleState(5, p_vehicle, q_ned_frd=q), cfg)
+    assert obs is not None and obs.refined
+    assert obs.p_ned_m == pytest.approx(p_sleeve, abs=0.02)
+    assert abs(math.degrees((obs.yaw_rad - yaw + math.pi / 2) % math.pi - math.pi / 2)) < 1.0
+    assert obs.length_m == pytest.approx(0.6, abs=0.03)
+    assert obs.diameter_m == pytest.approx(0.06, abs=0.01)
+    z_true = float((R_ned_cam.T @ (np.asarray(p_sleeve) - o))[2])
+    assert obs.distance_m == pytest.approx(z_true, abs=0.02)
+    assert obs.t_ns == 5 and obs.box_coarse == coarse
