@@ -28,7 +28,7 @@ from typing import Any
 from companion.camera.base import BaseSource
 from companion.config import Config
 from companion.domain import ApproachState, RGBDFrame, Setpoint
-from companion.errors import CameraError, CompanionError, FrameTimeoutError
+from companion.errors import CameraError, CompanionError, FrameTimeoutError, LinkError
 from companion.guidance import Guidance, GuidanceInputs, OperatorCommand, TickInputs, entry_refusal
 from companion.mailbox import Mailbox
 from companion.mavlink.commands import ApproachCommand
@@ -107,8 +107,9 @@ class Daemon:
         status = 0
         async with asyncio.TaskGroup() as tg:
             self._tg = tg
-            workers = [tg.create_task(self._supervise("camera", self._camera_loop)),
-                       tg.create_task(self._supervise("perception", self._perception_loop)),
+            workers = [tg.create_task(self._supervise("camera", self._camera_loop, lambda: self.stats.frames)),
+                       tg.create_task(self._supervise("perception", self._perception_loop,
+                                                      lambda: self.stats.frames_processed)),
                        tg.create_task(self._watchdog_loop())]
             try:
                 await self._guidance_loop(stop)
@@ -123,22 +124,27 @@ class Daemon:
 
     # ------------------------------------------------------------------------------------------ tasks
 
-    async def _supervise(self, name: str, body: Callable[[], Awaitable[None]]) -> None:
+    async def _supervise(self, name: str, body: Callable[[], Awaitable[None]],
+                         progress: Callable[[], int]) -> None:
+        """Run ``body`` forever: log each failure, restart with back-off (0.2 s doubling to 5 s, back to 0.2 s
+        once an attempt made progress: ``progress()`` grew during it)."""
         backoff_s = 0.2
         while True:
+            progress_before = progress()
             try:
                 await body()
-                backoff_s = 0.2
             except asyncio.CancelledError:
                 raise
             except CompanionError as err:
-                log.warning("%s: %s (retrying in %.1f s)", name, err, backoff_s)
+                log.warning("%s: %s (restarting)", name, err)
             except Exception:
                 self.stats.task_crashes += 1
-                log.exception("%s task crashed (restarting in %.1f s); guidance holds on stale data",
-                              name, backoff_s)
+                log.exception("%s task crashed (restarting); guidance holds on stale data", name)
             if name == "camera":
                 self.stats.camera_restarts += 1
+            if progress() > progress_before:
+                backoff_s = 0.2
+            log.debug("%s: restarting in %.1f s", name, backoff_s)
             await asyncio.sleep(backoff_s)
             backoff_s = min(backoff_s * 2.0, 5.0)
 
@@ -218,7 +224,10 @@ class Daemon:
         for note in out.notes:
             log.info("guidance: %s", note)
         if out.setpoint is not None:
-            await self.link.send_setpoint(out.setpoint)
+            try:
+                await self.link.send_setpoint(out.setpoint)
+            except (LinkError, OSError) as err:  # keep ticking: PX4's offboard-loss failsafe covers a dead link
+                log.warning("setpoint not sent: %s", err)
             self.last_setpoint = out.setpoint
             self.stats.setpoints += 1
             self.stats.tick_times_s.append(loop_t)
