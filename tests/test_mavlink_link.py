@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import asyncio
-import functools
 import os
 import random
 import socket
-from collections.abc import Awaitable, Callable
 from pathlib import Path
-from typing import Any
 
 import pytest
+from fixtures.asyncio_helpers import run_async, wait_until
 
 from companion.config import MavlinkConfig
 from companion.domain import ApproachState, Setpoint
@@ -22,23 +20,6 @@ from companion.mavlink.gcs import GcsClient
 from companion.mavlink.px4 import AutoSubMode, MainMode, MavCmd, MavResult
 from companion.mavlink.signing import signing_timestamp_now
 from companion.sim.vehicle import KinematicVehicle, Target, VehicleEndpoint
-
-
-def run_async(fn: Callable[..., Awaitable[None]]) -> Callable[..., None]:
-    @functools.wraps(fn)
-    def wrapper(*args: Any, **kwargs: Any) -> None:
-        asyncio.run(asyncio.wait_for(fn(*args, **kwargs), 20.0))
-    return wrapper
-
-
-async def wait_until(cond: Callable[[], bool], timeout_s: float = 2.0, step_s: float = 0.01) -> bool:
-    loop = asyncio.get_running_loop()
-    end = loop.time() + timeout_s
-    while loop.time() < end:
-        if cond():
-            return True
-        await asyncio.sleep(step_s)
-    return cond()
 
 
 def vehicle() -> KinematicVehicle:

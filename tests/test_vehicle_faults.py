@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import asyncio
-import functools
-from collections.abc import Awaitable, Callable
-from typing import Any
+
+from fixtures.asyncio_helpers import run_async, wait_until
 
 from companion.config import MavlinkConfig
 from companion.domain import Setpoint
@@ -15,23 +14,6 @@ from companion.mavlink.gcs import GcsClient
 from companion.mavlink.px4 import MainMode, MavResult
 from companion.sim.faults import Faults, FaultyUdpProxy
 from companion.sim.vehicle import KinematicVehicle, VehicleEndpoint
-
-
-def run_async(fn: Callable[..., Awaitable[None]]) -> Callable[..., None]:
-    @functools.wraps(fn)
-    def wrapper(*args: Any, **kwargs: Any) -> None:
-        asyncio.run(asyncio.wait_for(fn(*args, **kwargs), 20.0))
-    return wrapper
-
-
-async def wait_until(cond: Callable[[], bool], timeout_s: float = 2.0, step_s: float = 0.01) -> bool:
-    loop = asyncio.get_running_loop()
-    end = loop.time() + timeout_s
-    while loop.time() < end:
-        if cond():
-            return True
-        await asyncio.sleep(step_s)
-    return cond()
 
 
 @run_async
