@@ -17,6 +17,9 @@ frame at the end of a datagram is dropped (UDP never splits frames across datagr
 
 from __future__ import annotations
 
+import hashlib
+import hmac
+
 import importlib
 from collections.abc import Generator
 from dataclasses import dataclass
@@ -128,6 +131,24 @@ class Codec:
     def signing(self) -> bool:
         return self._mav.signing.secret_key is not None
 
+    def _decode_frame(self, frame: bytearray, streams: dict[Any, int] | None) -> Any:
+        """pymavlink's decode; with ``streams`` (a forged frame), its signing streams are restored after it:
+        a forged telemetry frame may still pass as unsigned, but must not move the sender's stream."""
+        try:
+            return self._mav.decode(frame)
+        finally:
+            if streams is not None:
+                self._mav.signing.stream_timestamps.clear()
+                self._mav.signing.stream_timestamps.update(streams)
+
+    def _forged(self, frame: bytearray) -> bool:
+        """A MAVLink 2 frame that carries a signature which is not ours (only when signing is on)."""
+        key = self._mav.signing.secret_key
+        if key is None or len(frame) < 10 or frame[0] != 0xFD or not frame[2] & 0x01:
+            return False
+        expected = hashlib.sha256(bytes(key) + bytes(frame[:-6])).digest()[:6]
+        return not hmac.compare_digest(expected, bytes(frame[-6:]))
+
     def _allow_unsigned(self, _mav: Any, msg_id: int) -> bool:
         return msg_id not in self._require_signed
 
@@ -194,8 +215,19 @@ class Codec:
                     self.stats.garbage_bytes += off - last_end
                 frame = bytearray(data[off:off + length])
                 skip = 1
+                forged = self._forged(frame)
+                if forged and (frame[7] | frame[8] << 8 | frame[9] << 16) in self._require_signed:
+                    # refused here, before pymavlink: its check records the sender's signing timestamp
+                    # before it verifies the signature, so one forged frame with a future timestamp would
+                    # make the real ground station's signed commands look like replays. Skipped whole, as
+                    # pymavlink's own signature failures are below.
+                    self.stats.rejected_signature += 1
+                    last_end = off + length
+                    off, length = gen.send(length)
+                    continue
+                streams = dict(self._mav.signing.stream_timestamps) if forged else None
                 try:
-                    msg = self._mav.decode(frame)
+                    msg = self._decode_frame(frame, streams)
                 except mav_error as err:
                     if "signature" in str(getattr(err, "message", err)):
                         self.stats.rejected_signature += 1
