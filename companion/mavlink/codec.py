@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import hashlib
 import hmac
-
 import importlib
 from collections.abc import Generator
 from dataclasses import dataclass
