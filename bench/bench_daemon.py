@@ -59,7 +59,9 @@ def closed_loop(detector: str, record: Path) -> None:
     print(f"closed loop ({detector}): success {r.success}, detector {r.detector_fps:.1f} fps "
           f"(mean inference {r.mean_infer_ms:.1f} ms), setpoints {r.setpoint_rate_hz:.2f} Hz, "
           f"setpoint jitter p99 {r.setpoint_jitter_p99_ms:.1f} ms, "
-          f"frame-to-setpoint p50 {r.frame_to_setpoint_ms_p50:.0f} ms p99 {r.frame_to_setpoint_ms_p99:.0f} ms")
+          f"frame-to-setpoint p50 {r.frame_to_setpoint_ms_p50:.0f} ms p99 {r.frame_to_setpoint_ms_p99:.0f} ms "
+          f"(from the render instant: p50 {r.capture_to_setpoint_ms_p50:.0f} ms p99 "
+          f"{r.capture_to_setpoint_ms_p99:.0f} ms)")
 
 
 def replay_speed(record: Path, detector: str) -> None:

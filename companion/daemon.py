@@ -60,11 +60,15 @@ class DaemonStats:
     task_crashes: int = 0
     infer_ms: list[float] = field(default_factory=list)
     tick_times_s: list[float] = field(default_factory=list)  # event-loop time of each setpoint sent
-    frame_to_setpoint_ms: list[float] = field(default_factory=list)  # frame capture -> first setpoint after it
+    # frame arrival in the daemon -> the first setpoint streamed after its perception result (for a live D455,
+    # frames are stamped on arrival, so this is also capture -> setpoint as the daemon sees it)
+    frame_to_setpoint_ms: list[float] = field(default_factory=list)
+    # frame t_ns (for the synthetic camera: the pose/exposure instant, before rendering) -> that setpoint
+    capture_to_setpoint_ms: list[float] = field(default_factory=list)
     states: list[tuple[int, str, str]] = field(default_factory=list)  # (t_ns, state, reason)
 
     def keep_last(self, n: int = 20000) -> None:
-        for name in ("infer_ms", "tick_times_s", "frame_to_setpoint_ms"):
+        for name in ("infer_ms", "tick_times_s", "frame_to_setpoint_ms", "capture_to_setpoint_ms"):
             v = getattr(self, name)
             if len(v) > n:
                 del v[: len(v) - n]
@@ -83,14 +87,15 @@ class Daemon:
         self.recorder = recorder
         self.guidance = Guidance(cfg.guidance)
         self.stats = DaemonStats()
-        self._mailbox: Mailbox[RGBDFrame] = Mailbox()
+        self._mailbox: Mailbox[tuple[RGBDFrame, int]] = Mailbox()  # (frame, arrival time on self.clock)
         self._t_last_frame_ns: int | None = None
         self._last_result: PerceptionResult | None = None
         self._pending: OperatorCommand = OperatorCommand.NONE
         self._offboard_denied = False
         self._last_tick_wall = 0.0
         self._last_camera_wall = 0.0
-        self._awaiting_setpoint_for: int | None = None  # frame t_ns whose result has not reached a setpoint
+        # (frame t_ns, arrival) of the newest perception result that has not reached a setpoint yet
+        self._awaiting_setpoint_for: tuple[int, int] | None = None
         self._tg: asyncio.TaskGroup | None = None
         self.ready = asyncio.Event()
         self.last_setpoint: Setpoint | None = None
@@ -164,18 +169,18 @@ class Daemon:
                 self._last_camera_wall = time.monotonic()
                 self.stats.frames += 1
                 self._t_last_frame_ns = frame.t_ns
-                self._mailbox.put(frame)
+                self._mailbox.put((frame, self.clock()))
                 self.stats.frames_dropped = self._mailbox.dropped
                 if not self.ready.is_set():
                     self.ready.set()
 
     async def _perception_loop(self) -> None:
         while True:
-            frame = await self._mailbox.get()
+            frame, arrival_ns = await self._mailbox.get()
             vehicle = self.link.vehicle_state_at(frame.t_ns)
             res = await asyncio.to_thread(self.perception.process, frame, vehicle)
             self._last_result = res
-            self._awaiting_setpoint_for = frame.t_ns
+            self._awaiting_setpoint_for = (frame.t_ns, arrival_ns)
             st = self.stats
             st.frames_processed += 1
             st.infer_ms.append(res.infer_ms)
@@ -232,7 +237,10 @@ class Daemon:
             self.stats.setpoints += 1
             self.stats.tick_times_s.append(loop_t)
             if self._awaiting_setpoint_for is not None:
-                self.stats.frame_to_setpoint_ms.append((now - self._awaiting_setpoint_for) / 1e6)
+                t_capture, t_arrival = self._awaiting_setpoint_for
+                sent = self.clock()
+                self.stats.frame_to_setpoint_ms.append((sent - t_arrival) / 1e6)
+                self.stats.capture_to_setpoint_ms.append((sent - t_capture) / 1e6)
                 self._awaiting_setpoint_for = None
         if out.request_offboard:
             self._spawn(self._request_offboard())

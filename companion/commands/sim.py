@@ -45,9 +45,10 @@ def _table(result: Any) -> str:
     for r in result.runs:
         p50 = f"{r.frame_to_setpoint_ms_p50:.0f}" if r.frame_to_setpoint_ms_p50 is not None else "-"
         p99 = f"{r.frame_to_setpoint_ms_p99:.0f}" if r.frame_to_setpoint_ms_p99 is not None else "-"
+        c99 = f"{r.capture_to_setpoint_ms_p99:.0f}" if r.capture_to_setpoint_ms_p99 is not None else "-"
         lines.append(f"{r.name}: detector {r.detector_fps:.1f} fps (mean inference {r.mean_infer_ms:.1f} ms), "
-                     f"setpoints {r.setpoint_rate_hz:.1f} Hz, frame-to-setpoint p50 {p50} ms p99 {p99} ms, "
-                     f"{r.frames_processed}/{r.frames} frames processed")
+                     f"setpoints {r.setpoint_rate_hz:.1f} Hz, frame-to-setpoint p50 {p50} ms p99 {p99} ms "
+                     f"(from the render instant p99 {c99} ms), {r.frames_processed}/{r.frames} frames processed")
     return "\n".join(lines)
 
 

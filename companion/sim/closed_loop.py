@@ -62,6 +62,8 @@ class RunResult:
     mean_infer_ms: float
     frame_to_setpoint_ms_p50: float | None
     frame_to_setpoint_ms_p99: float | None
+    capture_to_setpoint_ms_p50: float | None
+    capture_to_setpoint_ms_p99: float | None
     states: list[tuple[float, str, str]] = field(default_factory=list)
     trajectory: list[tuple[float, float, float, float, float]] = field(default_factory=list, repr=False)
     sleeve_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -209,6 +211,7 @@ async def _run_one(run: Run, cfg: Config, detector: BoxDetector | str, record_pa
     dur = max(1e-6, (traj[-1][0] if traj else 0.0))
     ticks = np.diff(np.asarray(st.tick_times_s)) if len(st.tick_times_s) > 2 else np.array([])
     f2s = np.asarray(st.frame_to_setpoint_ms)
+    c2s = np.asarray(st.capture_to_setpoint_ms)
     return RunResult(
         name=run.name, success=docked, final_state=daemon.state.name,
         time_to_hold_s=t_hold, error_m={"x": float(err[0]), "y": float(err[1]), "z": float(err[2])},
@@ -221,6 +224,8 @@ async def _run_one(run: Run, cfg: Config, detector: BoxDetector | str, record_pa
         mean_infer_ms=float(np.mean(st.infer_ms)) if st.infer_ms else 0.0,
         frame_to_setpoint_ms_p50=float(np.percentile(f2s, 50)) if f2s.size else None,
         frame_to_setpoint_ms_p99=float(np.percentile(f2s, 99)) if f2s.size else None,
+        capture_to_setpoint_ms_p50=float(np.percentile(c2s, 50)) if c2s.size else None,
+        capture_to_setpoint_ms_p99=float(np.percentile(c2s, 99)) if c2s.size else None,
         states=[((t - st.states[0][0]) / 1e9, s, r) for t, s, r in st.states],
         trajectory=traj, sleeve_ned_m=(float(sleeve[0]), float(sleeve[1]), float(sleeve[2])),
         sleeve_yaw_deg=run.sleeve.yaw_deg,
