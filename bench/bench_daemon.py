@@ -85,15 +85,18 @@ async def _arm(url: str) -> int | None:
         return out.result
 
 
-def memory(minutes: float, tmp: Path) -> None:
+def memory(minutes: float, tmp: Path, model: str | None) -> None:
     p1, p2 = _free_port(), _free_port()
     env = dict(os.environ)
     vs = subprocess.Popen([sys.executable, "-m", "companion", "vehicle-sim", "--mavlink", f"udpin:127.0.0.1:{p1}",
                            "--mavlink", f"udpin:127.0.0.1:{p2}"], env=env, stdout=subprocess.DEVNULL,
                           stderr=subprocess.DEVNULL)
     cfg = tmp / "bench.yaml"
-    cfg.write_text(yaml.safe_dump({"camera": {"source": "synthetic", "scenario": "paper-table5"},
-                                   "mavlink": {"url": f"udpout:127.0.0.1:{p1}"}}))
+    doc: dict[str, object] = {"camera": {"source": "synthetic", "scenario": "paper-table5"},
+                              "mavlink": {"url": f"udpout:127.0.0.1:{p1}"}}
+    if model:
+        doc["detector"] = {"model": model}
+    cfg.write_text(yaml.safe_dump(doc))
     log = (tmp / "daemon.log").open("wb")
     d = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg)], env=env, stdout=log,
                          stderr=subprocess.STDOUT)
@@ -130,14 +133,17 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--detector", choices=("model", "oracle"), default="model")
     ap.add_argument("--skip-memory", action="store_true")
+    ap.add_argument("--memory-only", action="store_true")
+    ap.add_argument("--model", default=None, help="ONNX model for the memory run (default: the shipped one)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         rec = tmp / "run.mcap"
-        closed_loop(args.detector, rec)
-        replay_speed(rec, args.detector)
+        if not args.memory_only:
+            closed_loop(args.detector, rec)
+            replay_speed(rec, args.detector)
         if not args.skip_memory:
-            memory(args.minutes, tmp)
+            memory(args.minutes, tmp, args.model)
 
 
 if __name__ == "__main__":

@@ -67,7 +67,7 @@ class DaemonStats:
     capture_to_setpoint_ms: list[float] = field(default_factory=list)
     states: list[tuple[int, str, str]] = field(default_factory=list)  # (t_ns, state, reason)
 
-    def keep_last(self, n: int = 20000) -> None:
+    def keep_last(self, n: int = 3000) -> None:
         for name in ("infer_ms", "tick_times_s", "frame_to_setpoint_ms", "capture_to_setpoint_ms"):
             v = getattr(self, name)
             if len(v) > n:
