@@ -1,0 +1,53 @@
+"""``companion bench detector [--model M.onnx ...]``: onnxruntime latency, side by side, median of N runs.
+
+Each model gets its own session (``--threads`` intra-op threads); the runs are interleaved round-robin so
+every model sees the same machine load. The input is an 848x480 frame letterboxed to each model's input size.
+``bench/bench_detector.py`` adds the unfused export and the n-scale YOLOv8n-OBB graph (needs torch).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("bench", help="benchmarks")
+    bsub = p.add_subparsers(dest="bench_command", metavar="WHAT", required=True)
+    d = bsub.add_parser("detector", help="detector latency (onnxruntime), median over --runs")
+    d.add_argument(
+        "--model",
+        action="append",
+        default=[],
+        metavar="M.onnx",
+        help="model to time (repeatable; default: the shipped model)",
+    )
+    d.add_argument("--runs", type=int, default=100)
+    d.add_argument("--warmup", type=int, default=10)
+    d.add_argument("--threads", type=int, default=2)
+    d.add_argument(
+        "--full",
+        action="store_true",
+        help="time detect() (letterbox + network + decode + NMS) instead of the network alone",
+    )
+    d.add_argument("--json", default=None)
+    d.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from companion.infer.bench import bench_models
+    from companion.infer.detector import shipped_model_path
+
+    models = [Path(m) for m in args.model] or [shipped_model_path()]
+    res = bench_models(models, runs=args.runs, warmup=args.warmup, threads=args.threads, full=args.full)
+    for r in res:
+        print(
+            f"{r['model']}: median {r['median_ms']:.2f} ms  p90 {r['p90_ms']:.2f} ms  "
+            f"({r['runs']} runs, {r['threads']} threads, input {r['input_w']}x{r['input_h']}, "
+            f"{r['size_mb']:.2f} MB)"
+        )
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=1))
+    return 0

@@ -1,0 +1,246 @@
+"""Synthetic detector data set on the synthetic D455 renderer, in the ultralytics OBB layout.
+
+``generate_dataset(out_dir, n, seed)`` writes, for frame ``i`` of ``n``:
+
+- ``images/<name>.png``: the colour image (BGR PNG, the renderer's 848x480 by default);
+- ``labels/<name>.txt``: one line per visible sleeve, ``class x1 y1 x2 y2 x3 y3 x4 y4`` with the corners
+  normalised by the image width/height (ultralytics OBB text format; empty file = no sleeve);
+- ``depth/<name>.png``: aligned depth, 16-bit PNG, millimetres (0 = no data);
+- ``meta/<name>.json``: the camera pose, the sleeve's distance and size, the image effects (for analysis).
+
+Every frame is drawn from its own generator seeded with ``(seed, i)``, so a set can be built in parallel
+shards (``start``) and two sets with different ``seed`` never share a frame. Scenes come from
+``random_scene``; camera poses put the sleeve at a depth of ``distance_m`` (default 1-8 m) anywhere in or near
+the image (some frames partly clipped), with any body yaw and a camera tilt up to ``max_tilt_deg``; a share of
+the frames have no sleeve at all (sleeve-free scenes or the camera looking past it), and fog, noise, blur and
+exposure vary per frame.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from companion.domain import OrientedBox
+from companion.geometry import R_BODY_CAM_DOWN, quat_from_euler, quat_to_matrix
+from companion.sim.render import ImageEffects, Renderer, RenderResult, d455_intrinsics, random_scene
+
+__all__ = [
+    "DatasetOptions",
+    "LabelledFrame",
+    "box_to_label_line",
+    "generate_dataset",
+    "iter_frames",
+    "label_line_to_box",
+    "read_labels",
+    "sample_frame",
+]
+
+
+@dataclass(frozen=True)
+class DatasetOptions:
+    width_px: int = 848
+    height_px: int = 480
+    distance_m: tuple[float, float] = (1.0, 8.0)
+    max_tilt_deg: float = 30.0
+    no_sleeve_scene_frac: float = 0.08
+    look_away_frac: float = 0.07
+    out_of_frame_margin: float = 0.08  # sleeve centres up to this fraction outside the image
+    min_mask_px: int = 10  # a sleeve gets a label only with this many visible pixels ...
+    min_length_px: float = 6.0  # ... and a visible length of at least this ...
+    min_visible_fraction: float = 0.2  # ... and this share of its silhouette in view
+    frames_per_scene: int = 5  # camera poses per random scene (building a scene's texture costs ~0.1 s)
+
+
+@dataclass(frozen=True, eq=False)
+class LabelledFrame:
+    name: str
+    result: RenderResult
+    boxes: tuple[OrientedBox, ...]
+    meta: dict[str, object]
+
+
+def box_to_label_line(box: OrientedBox, width_px: int, height_px: int, cls: int = 0) -> str:
+    c = box.corners_px()
+    vals = []
+    for x, y in c:
+        vals += [f"{x / width_px:.6f}", f"{y / height_px:.6f}"]
+    return f"{cls} " + " ".join(vals)
+
+
+def label_line_to_box(line: str, width_px: int, height_px: int) -> tuple[int, OrientedBox]:
+    """Parse one ultralytics OBB label line back into (class, OrientedBox) in pixels."""
+    parts = line.split()
+    if len(parts) != 9:
+        raise ValueError(f"expected 9 fields (class + 4 corners), got {len(parts)}: {line!r}")
+    cls = int(float(parts[0]))
+    pts = np.array([float(v) for v in parts[1:]], np.float32).reshape(4, 2)
+    pts[:, 0] *= width_px
+    pts[:, 1] *= height_px
+    (cx, cy), (w, h), a = cv2.minAreaRect(pts)
+    return cls, OrientedBox.from_min_area_rect(((float(cx), float(cy)), (float(w), float(h)), float(a)))
+
+
+def read_labels(path: Path, width_px: int, height_px: int) -> list[tuple[int, OrientedBox]]:
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        if line.strip():
+            out.append(label_line_to_box(line, width_px, height_px))
+    return out
+
+
+def _pose(
+    rng: np.random.Generator,
+    p_target: npt.NDArray[np.float64],
+    opts: DatasetOptions,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    look_away: bool,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], dict[str, float]]:
+    yaw = float(rng.uniform(-math.pi, math.pi))
+    tilt = math.radians(float(rng.uniform(0.0, opts.max_tilt_deg)))
+    tdir = float(rng.uniform(-math.pi, math.pi))
+    roll, pitch = tilt * math.cos(tdir), tilt * math.sin(tdir)
+    R_ned_body = quat_to_matrix(quat_from_euler(roll, pitch, yaw))
+    R_ned_cam = R_ned_body @ R_BODY_CAM_DOWN
+    w, h = opts.width_px, opts.height_px
+    m = opts.out_of_frame_margin
+    if look_away:  # the sleeve's centre lands well outside the image
+        side = int(rng.integers(0, 4))
+        u = float(rng.uniform(-0.9, -0.45)) * w if side == 0 else float(rng.uniform(1.45, 1.9)) * w
+        v = float(rng.uniform(0, h))
+        if side >= 2:
+            u = float(rng.uniform(0, w))
+            v = float(rng.uniform(-0.9, -0.45)) * h if side == 2 else float(rng.uniform(1.45, 1.9)) * h
+    else:
+        u = float(rng.uniform(-m, 1 + m)) * w
+        v = float(rng.uniform(-m, 1 + m)) * h
+    z = float(rng.uniform(*opts.distance_m))
+    d_cam = np.array([(u - cx) / fx, (v - cy) / fy, 1.0])
+    p_cam = p_target - R_ned_cam @ (d_cam * z)
+    info = {"yaw_rad": yaw, "roll_rad": roll, "pitch_rad": pitch, "distance_m": z, "u_px": u, "v_px": v}
+    return R_ned_cam, p_cam, info
+
+
+def _scene(seed: int, scene_index: int, opts: DatasetOptions) -> Renderer:
+    rng = np.random.default_rng([int(seed), int(scene_index), 0x5CE4E])
+    with_sleeve = rng.random() >= opts.no_sleeve_scene_frac
+    scene = random_scene(rng, with_sleeve=with_sleeve)
+    K = d455_intrinsics(opts.width_px, opts.height_px)
+    return Renderer(scene, intrinsics=K, seed=int(rng.integers(0, 2**31 - 1)))
+
+
+def sample_frame(
+    seed: int, index: int, opts: DatasetOptions | None = None, renderer: Renderer | None = None
+) -> LabelledFrame:
+    """Render frame ``index`` of the set ``seed`` (deterministic; ``renderer`` is a cache of its scene)."""
+    opts = opts or DatasetOptions()
+    scene_index = index // opts.frames_per_scene
+    if renderer is None:
+        renderer = _scene(seed, scene_index, opts)
+    scene, K = renderer.scene, renderer.K
+    rng = np.random.default_rng([int(seed), int(index)])
+    effects = ImageEffects(
+        exposure_gain=float(np.exp(rng.uniform(math.log(0.6), math.log(1.5)))),
+        blur_sigma_px=float(rng.choice([0.0, 0.0, rng.uniform(0.3, 1.5)])),
+        color_noise_sigma=float(rng.uniform(1.0, 7.0)),
+    )
+    if scene.sleeves:
+        p_target = np.asarray(scene.sleeves[0].p_ned_m, dtype=np.float64)
+    else:
+        p_target = np.asarray(scene.conductors[0].p_ned_m, dtype=np.float64)
+    look_away = bool(rng.random() < opts.look_away_frac)
+    R_ned_cam, p_cam, info = _pose(rng, p_target, opts, K.fx_px, K.fy_px, K.cx_px, K.cy_px, look_away)
+    res = renderer.render(R_ned_cam, p_cam, t_ns=0, seq=int(index), effects=effects)
+    boxes = []
+    labelled = []
+    for t in res.truth:
+        ok = (
+            t.box is not None
+            and t.mask_px >= opts.min_mask_px
+            and t.box.length_px >= opts.min_length_px
+            and t.visible_fraction >= opts.min_visible_fraction
+        )
+        labelled.append(ok)
+        if ok and t.box is not None:
+            boxes.append(t.box)
+    meta: dict[str, object] = {
+        "seed": int(seed),
+        "index": int(index),
+        "scene_index": int(scene_index),
+        "with_sleeve": bool(scene.sleeves),
+        "look_away": look_away,
+        "ground": scene.ground,
+        "fog_visibility_m": scene.fog_visibility_m if math.isfinite(scene.fog_visibility_m) else None,
+        "exposure_gain": effects.exposure_gain,
+        "blur_sigma_px": effects.blur_sigma_px,
+        "color_noise_sigma": effects.color_noise_sigma,
+        **info,
+        "sleeves": [
+            {
+                "mask_px": t.mask_px,
+                "visible_fraction": t.visible_fraction,
+                "length_m": t.length_m,
+                "diameter_m": t.diameter_m,
+                "labelled": ok,
+                "box": None
+                if t.box is None
+                else [t.box.cx_px, t.box.cy_px, t.box.length_px, t.box.width_px, t.box.angle_rad],
+            }
+            for t, ok in zip(res.truth, labelled, strict=True)
+        ],
+        "p_ned_cam_m": [float(v) for v in p_cam],
+    }
+    return LabelledFrame(f"s{seed}_{index:06d}", res, tuple(boxes), meta)
+
+
+def iter_frames(
+    seed: int, n: int, start: int = 0, opts: DatasetOptions | None = None
+) -> Iterator[LabelledFrame]:
+    opts = opts or DatasetOptions()
+    cache: tuple[int, Renderer] | None = None
+    for i in range(start, start + n):
+        si = i // opts.frames_per_scene
+        if cache is None or cache[0] != si:
+            cache = (si, _scene(seed, si, opts))
+        yield sample_frame(seed, i, opts, cache[1])
+
+
+def generate_dataset(
+    out_dir: str | Path,
+    n: int,
+    seed: int,
+    start: int = 0,
+    opts: DatasetOptions | None = None,
+    write_depth: bool = True,
+    png_compression: int = 1,
+) -> Path:
+    """Write frames ``start .. start + n - 1`` of set ``seed`` under ``out_dir``; returns ``out_dir``."""
+    opts = opts or DatasetOptions()
+    out = Path(out_dir)
+    dirs = {k: out / k for k in ("images", "labels", "depth", "meta")}
+    for k, d in dirs.items():
+        if k != "depth" or write_depth:
+            d.mkdir(parents=True, exist_ok=True)
+    params = [cv2.IMWRITE_PNG_COMPRESSION, int(png_compression)]
+    for fr in iter_frames(seed, n, start, opts):
+        f = fr.result.frame
+        cv2.imwrite(str(dirs["images"] / f"{fr.name}.png"), f.color_bgr, params)
+        lines = [box_to_label_line(b, f.intrinsics.width_px, f.intrinsics.height_px) for b in fr.boxes]
+        (dirs["labels"] / f"{fr.name}.txt").write_text("".join(line + "\n" for line in lines))
+        if write_depth:
+            mm = np.clip(np.round(f.depth_m * 1000.0), 0, 65535).astype(np.uint16)
+            cv2.imwrite(str(dirs["depth"] / f"{fr.name}.png"), mm, params)
+        (dirs["meta"] / f"{fr.name}.json").write_text(json.dumps(fr.meta))
+    return out

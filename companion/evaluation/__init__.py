@@ -1,0 +1,1 @@
+"""Evaluation of the detector (and, from its own module, the localization)."""

@@ -1,0 +1,265 @@
+"""Precision, recall and mAP@0.5 (exact rotated IoU) of oriented-box detections against labels.
+
+AP is computed like ultralytics / COCO: detections of all images sorted by score, matched greedily (highest
+score first) to the unmatched ground-truth box of highest IoU >= the threshold, the precision envelope
+integrated over 101 recall points. Precision and recall are reported at the operating score threshold
+(the detector's configured ``score_threshold``): detections below it do not count.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from companion.domain import OrientedBox
+from companion.infer.rotated_iou import rotated_iou_matrix
+
+__all__ = [
+    "HELD_OUT_N",
+    "HELD_OUT_SEED",
+    "DetectionEval",
+    "EvalSample",
+    "ImageResult",
+    "average_precision",
+    "evaluate",
+    "evaluate_detector",
+    "load_labelled_dir",
+    "match_image",
+    "synthetic_held_out",
+]
+
+F64 = npt.NDArray[np.float64]
+
+
+def _arr(boxes: Sequence[OrientedBox]) -> F64:
+    if not boxes:
+        return np.zeros((0, 5))
+    return np.array(
+        [[b.cx_px, b.cy_px, b.length_px, b.width_px, b.angle_rad] for b in boxes], dtype=np.float64
+    )
+
+
+@dataclass(frozen=True)
+class ImageResult:
+    """Per image: each detection's score, whether it is a true positive, and its matched truth index."""
+
+    scores: tuple[float, ...]
+    tp: tuple[bool, ...]
+    matched_truth: tuple[int, ...]  # -1 for a false positive
+    ious: tuple[float, ...]
+    n_truth: int
+
+
+@dataclass(frozen=True)
+class DetectionEval:
+    precision: float
+    recall: float
+    map50: float
+    n_images: int
+    n_truth: int
+    n_detections: int
+    tp: int
+    fp: int
+    fn: int
+    score_threshold: float
+    iou_threshold: float
+    mean_iou_tp: float
+    extra: dict[str, object] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, object]:
+        d = asdict(self)
+        extra = d.pop("extra")
+        d.update(extra)
+        return d
+
+
+def match_image(
+    dets: Sequence[OrientedBox], truths: Sequence[OrientedBox], iou_threshold: float = 0.5
+) -> ImageResult:
+    order = sorted(range(len(dets)), key=lambda i: -dets[i].score)
+    d = [dets[i] for i in order]
+    iou = rotated_iou_matrix(_arr(d), _arr(truths))
+    used = np.zeros(len(truths), dtype=bool)
+    tp, matched, ious = [], [], []
+    for i in range(len(d)):
+        best, bj = 0.0, -1
+        for j in range(len(truths)):
+            if not used[j] and iou[i, j] >= iou_threshold and iou[i, j] > best:
+                best, bj = float(iou[i, j]), j
+        if bj >= 0:
+            used[bj] = True
+        tp.append(bj >= 0)
+        matched.append(bj)
+        ious.append(best)
+    return ImageResult(tuple(float(b.score) for b in d), tuple(tp), tuple(matched), tuple(ious), len(truths))
+
+
+def average_precision(scores: npt.ArrayLike, tp: npt.ArrayLike, n_truth: int) -> float:
+    """101-point interpolated AP (COCO / ultralytics 'interp')."""
+    s = np.asarray(scores, dtype=np.float64)
+    t = np.asarray(tp, dtype=bool)
+    if n_truth == 0:
+        return float("nan")
+    if s.size == 0:
+        return 0.0
+    order = np.argsort(-s, kind="stable")
+    t = t[order]
+    ctp = np.cumsum(t)
+    cfp = np.cumsum(~t)
+    recall = ctp / n_truth
+    precision = ctp / np.maximum(ctp + cfp, 1)
+    mrec = np.concatenate(([0.0], recall, [1.0]))
+    mpre = np.concatenate(([1.0], precision, [0.0]))
+    mpre = np.flip(np.maximum.accumulate(np.flip(mpre)))
+    x = np.linspace(0, 1, 101)
+    return float(np.trapezoid(np.interp(x, mrec, mpre), x))
+
+
+def evaluate(
+    detections: Sequence[Sequence[OrientedBox]],
+    truths: Sequence[Sequence[OrientedBox]],
+    score_threshold: float,
+    iou_threshold: float = 0.5,
+) -> DetectionEval:
+    """``detections[i]`` / ``truths[i]``: the boxes of image i (detections with a low score cut-off)."""
+    if len(detections) != len(truths):
+        raise ValueError(f"{len(detections)} detection lists for {len(truths)} images")
+    results = [match_image(d, t, iou_threshold) for d, t in zip(detections, truths, strict=True)]
+    scores = np.array([s for r in results for s in r.scores], dtype=np.float64)
+    tp = np.array([x for r in results for x in r.tp], dtype=bool)
+    ious = np.array([x for r in results for x in r.ious], dtype=np.float64)
+    n_truth = sum(r.n_truth for r in results)
+    ap = average_precision(scores, tp, n_truth)
+    op = scores >= score_threshold
+    tp_op = int(tp[op].sum())
+    fp_op = int((~tp[op]).sum())
+    fn_op = n_truth - tp_op
+    precision = tp_op / max(tp_op + fp_op, 1)
+    recall = tp_op / n_truth if n_truth else float("nan")
+    mean_iou = float(ious[op & tp].mean()) if (op & tp).any() else 0.0
+    return DetectionEval(
+        precision=float(precision),
+        recall=float(recall),
+        map50=ap,
+        n_images=len(results),
+        n_truth=n_truth,
+        n_detections=int(op.sum()),
+        tp=tp_op,
+        fp=fp_op,
+        fn=fn_op,
+        score_threshold=float(score_threshold),
+        iou_threshold=float(iou_threshold),
+        mean_iou_tp=mean_iou,
+    )
+
+
+# ------------------------------------------------------------------------------------------ data sets
+
+HELD_OUT_SEED = 900001  # synthetic frames of this set are never used in training (training uses seed 1)
+HELD_OUT_N = 500
+
+
+@dataclass(frozen=True, eq=False)
+class EvalSample:
+    name: str
+    color_bgr: npt.NDArray[np.uint8]
+    truths: tuple[OrientedBox, ...]
+    distance_m: float | None = None
+
+
+def load_labelled_dir(root: str, limit: int | None = None) -> list[EvalSample]:
+    """An ultralytics-OBB-format directory: images/*.png|jpg with labels/<stem>.txt (and optional meta/)."""
+    import json
+    from pathlib import Path
+
+    import cv2
+
+    from companion.dataset import read_labels
+    from companion.errors import CompanionError
+
+    r = Path(root)
+    imgdir = r / "images" if (r / "images").is_dir() else r
+    paths = sorted(p for p in imgdir.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp"))
+    if not paths:
+        raise CompanionError(
+            f"{root}: no images found (expected {root}/images/*.png and {root}/labels/*.txt)"
+        )
+    labdir = r / "labels" if (r / "labels").is_dir() else imgdir
+    out = []
+    for p in paths[:limit]:
+        im = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if im is None:
+            raise CompanionError(f"{p}: cannot read image")
+        h, w = im.shape[:2]
+        try:
+            labs = read_labels(labdir / f"{p.stem}.txt", w, h)
+        except ValueError as err:
+            raise CompanionError(f"{labdir / (p.stem + '.txt')}: {err}") from err
+        dist = None
+        mp = r / "meta" / f"{p.stem}.json"
+        if mp.exists():
+            dist = float(json.loads(mp.read_text()).get("distance_m", float("nan")))
+        out.append(EvalSample(p.stem, np.asarray(im, dtype=np.uint8), tuple(b for _, b in labs), dist))
+    return out
+
+
+def synthetic_held_out(n: int = HELD_OUT_N, seed: int = HELD_OUT_SEED) -> list[EvalSample]:
+    from companion.dataset import iter_frames
+
+    return [
+        EvalSample(f.name, np.array(f.result.frame.color_bgr), f.boxes, float(f.meta["distance_m"]))  # type: ignore[arg-type]
+        for f in iter_frames(seed, n)
+    ]
+
+
+def evaluate_detector(
+    detector: object, samples: Sequence[EvalSample], iou_threshold: float = 0.5, low_threshold: float = 0.01
+) -> DetectionEval:
+    """Run ``detector.detect_image`` on every sample; AP over all detections above ``low_threshold``,
+    precision/recall at the detector's configured threshold; recall split by distance where known."""
+    import time
+
+    dets, truths, lat = [], [], []
+    for s in samples:
+        t0 = time.perf_counter()
+        dets.append(detector.detect_image(s.color_bgr, score_threshold=low_threshold))  # type: ignore[attr-defined]
+        lat.append(time.perf_counter() - t0)
+        truths.append(s.truths)
+    thr = float(detector.cfg.score_threshold)  # type: ignore[attr-defined]
+    ev = evaluate(dets, truths, thr, iou_threshold)
+    extra: dict[str, object] = {"median_detect_ms": float(np.median(lat) * 1e3) if lat else 0.0}
+    bins = [(1.0, 3.0), (3.0, 5.0), (5.0, 6.5), (6.5, 8.01)]
+    by: dict[str, object] = {}
+    for lo, hi in bins:
+        idx = [i for i, s in enumerate(samples) if s.distance_m is not None and lo <= s.distance_m < hi]
+        if not idx:
+            continue
+        e = evaluate([dets[i] for i in idx], [truths[i] for i in idx], thr, iou_threshold)
+        by[f"{lo:g}-{min(hi, 8.0):g}m"] = {
+            "n_images": e.n_images,
+            "n_truth": e.n_truth,
+            "map50": e.map50,
+            "recall": e.recall,
+            "precision": e.precision,
+        }
+    if by:
+        extra["by_distance"] = by
+    misses = []
+    for s, d in zip(samples, dets, strict=True):
+        r = match_image([b for b in d if b.score >= thr], s.truths, iou_threshold)
+        hit = set(r.matched_truth)
+        for j, t in enumerate(s.truths):
+            if j not in hit:
+                misses.append(
+                    {
+                        "image": s.name,
+                        "distance_m": s.distance_m,
+                        "length_px": round(t.length_px, 1),
+                        "width_px": round(t.width_px, 1),
+                    }
+                )
+    extra["misses"] = misses[:50]
+    return DetectionEval(**{**ev.__dict__, "extra": extra})

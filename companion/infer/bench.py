@@ -1,0 +1,75 @@
+"""Latency measurement of detector models with onnxruntime, interleaved so all see the same load."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.config import DetectorConfig
+from companion.infer.decode import preprocess
+from companion.infer.detector import Detector
+
+__all__ = ["bench_models"]
+
+
+def bench_models(
+    models: Sequence[Path],
+    runs: int = 100,
+    warmup: int = 10,
+    threads: int = 2,
+    full: bool = False,
+    frame_wh: tuple[int, int] = (848, 480),
+    seed: int = 0,
+) -> list[dict[str, Any]]:
+    cfg = DetectorConfig(threads=threads, score_threshold=0.35)
+    dets = []
+    for m in models:
+        nc = _num_classes(m)
+        dets.append(Detector(m, DetectorConfig(threads=threads, num_classes=nc)))
+    rng = np.random.default_rng(seed)
+    img = rng.integers(0, 255, (frame_wh[1], frame_wh[0], 3), dtype=np.uint8)
+    inputs = [preprocess(img, d.input_size[0], d.input_size[1])[0] for d in dets]
+    times: list[list[float]] = [[] for _ in dets]
+    for r in range(warmup + runs):
+        for i, d in enumerate(dets):
+            t0 = time.perf_counter()
+            if full:
+                d.detect_image(img)
+            else:
+                d.raw(inputs[i])
+            dt = time.perf_counter() - t0
+            if r >= warmup:
+                times[i].append(dt)
+    del cfg
+    out = []
+    for m, d, ts in zip(models, dets, times, strict=True):
+        a = np.asarray(ts) * 1e3
+        out.append(
+            {
+                "model": str(m),
+                "median_ms": float(np.median(a)),
+                "p90_ms": float(np.percentile(a, 90)),
+                "mean_ms": float(a.mean()),
+                "runs": len(a),
+                "threads": threads,
+                "input_w": d.input_size[0],
+                "input_h": d.input_size[1],
+                "size_mb": Path(m).stat().st_size / 1e6,
+                "provider": d.provider,
+                "what": "detect_image" if full else "network",
+            }
+        )
+    return out
+
+
+def _num_classes(path: Path) -> int:
+    """Class count from the output shape (rows - 5), so any YOLOv8-OBB model can be timed."""
+    import onnxruntime as ort
+
+    s = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    rows = s.get_outputs()[0].shape[1]
+    return int(rows) - 5 if isinstance(rows, int) and rows > 5 else 1

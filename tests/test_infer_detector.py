@@ -1,0 +1,172 @@
+"""The runtime Detector on small hand-built ONNX graphs: validation errors and end-to-end decoding."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+from onnx import TensorProto, helper
+
+from companion.config import DetectorConfig
+from companion.domain import CameraIntrinsics, RGBDFrame
+from companion.errors import ModelError
+from companion.infer.detector import Detector
+
+
+def _const_model(
+    path: Path, in_shape: list[int | str], out: np.ndarray, names: str | None = None, imgsz: str | None = None
+) -> Path:
+    """A graph whose output is ``out`` plus 0 * mean(input), so it really consumes the input."""
+    x = helper.make_tensor_value_info("images", TensorProto.FLOAT, in_shape)
+    y = helper.make_tensor_value_info("output0", TensorProto.FLOAT, list(out.shape))
+    c = helper.make_node(
+        "Constant",
+        [],
+        ["c"],
+        value=helper.make_tensor("cv", TensorProto.FLOAT, out.shape, out.flatten().tolist()),
+    )
+    z = helper.make_node(
+        "Constant", [], ["zero"], value=helper.make_tensor("zv", TensorProto.FLOAT, [], [0.0])
+    )
+    m = helper.make_node("ReduceMean", ["images"], ["m"], keepdims=0)
+    mz = helper.make_node("Mul", ["m", "zero"], ["mz"])
+    add = helper.make_node("Add", ["c", "mz"], ["output0"])
+    g = helper.make_graph([c, z, m, mz, add], "g", [x], [y])
+    model = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    for k, v in (("names", names), ("imgsz", imgsz)):
+        if v is not None:
+            p = model.metadata_props.add()
+            p.key, p.value = k, v
+    onnx.save(model, str(path))
+    return path
+
+
+def _frame() -> RGBDFrame:
+    K = CameraIntrinsics.from_hfov(848, 480, 90.0)
+    return RGBDFrame(np.zeros((480, 848, 3), np.uint8), np.zeros((480, 848), np.float32), K, 0, 0)
+
+
+def _one_box_output(n: int = 50) -> np.ndarray:
+    out = np.zeros((1, 6, n), np.float32)
+    out[0, :, 0] = (320.0, 203.0, 64.0, 8.0, 0.8, 0.5)
+    out[0, :, 1] = (321.0, 203.0, 60.0, 8.0, 0.7, 0.5)  # duplicate: suppressed by NMS
+    out[0, :, 2] = (100.0, 100.0, 20.0, 4.0, 0.1, 0.0)  # below the score threshold
+    return out
+
+
+def test_detector_maps_a_known_output_to_boxes_in_original_pixels(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    p = _const_model(tmp_path / "m.onnx", [1, 3, 384, 640], _one_box_output(), names="{0: 'sleeve'}")
+    with caplog.at_level(logging.INFO, logger="companion.infer.detector"):
+        det = Detector(str(p), DetectorConfig(threads=1))
+    assert "CPUExecutionProvider" in caplog.text
+    assert det.input_size == (640, 384)
+    boxes = det.detect(_frame())
+    assert len(boxes) == 1
+    s = 848 / 640
+    b = boxes[0]
+    assert (b.cx_px, b.cy_px) == pytest.approx((320 * s, 192 * s), abs=1e-3)
+    assert (b.length_px, b.width_px, b.angle_rad, b.score) == pytest.approx(
+        (64 * s, 8 * s, 0.5, 0.8), abs=1e-4
+    )
+
+
+def test_dynamic_input_axes_take_the_size_from_the_metadata_or_the_default(tmp_path: Path) -> None:
+    out = _one_box_output()
+    p = _const_model(tmp_path / "d.onnx", [1, 3, "h", "w"], out, imgsz="[640, 640]")
+    assert Detector(p, DetectorConfig()).input_size == (640, 640)
+    q = _const_model(tmp_path / "e.onnx", ["b", 3, "h", "w"], out)
+    assert Detector(q, DetectorConfig()).input_size == (640, 384)
+
+
+@pytest.mark.parametrize(
+    ("in_shape", "out_shape", "nc", "message"),
+    [
+        (
+            [3, 384, 640],
+            (1, 6, 50),
+            1,
+            r"input 'images' has shape \(3, 384, 640\) \(rank 3\); expected \(1, 3, H, W\)",
+        ),
+        (
+            [1, 1, 384, 640],
+            (1, 6, 50),
+            1,
+            r"input 'images' has shape \(1, 1, 384, 640\); expected \(1, 3, H, W\)",
+        ),
+        (
+            [1, 3, 384, 640],
+            (6, 50),
+            1,
+            r"output 'output0' has shape \(6, 50\); expected the YOLOv8-OBB layout",
+        ),
+        ([1, 3, 384, 640], (1, 50, 6), 1, r"shape \(1, 50, 6\): rows and anchors look transposed"),
+        (
+            [1, 3, 384, 640],
+            (1, 20, 50),
+            1,
+            r"\(1, 20, 50\): 20 rows = 4 \+ 15 classes \+ 1 angle, but "
+            r"detector.num_classes is 1",
+        ),
+        (
+            [1, 3, 384, 640],
+            (1, 6, 50),
+            2,
+            r"\(1, 6, 50\): 6 rows = 4 \+ 1 classes \+ 1 angle, but "
+            r"detector.num_classes is 2",
+        ),
+        ([1, 3, 384, 640], (1, 5, 50), 1, r"5 rows cannot be cx, cy, w, h, class scores, angle"),
+        ([1, 3, 380, 640], (1, 6, 50), 1, r"input size 640x380 is not a multiple of the stride 32"),
+    ],
+)
+def test_every_model_validation_error_names_the_file_and_the_shapes(
+    tmp_path: Path, in_shape: list[int], out_shape: tuple[int, ...], nc: int, message: str
+) -> None:
+    p = _const_model(tmp_path / "bad.onnx", in_shape, np.zeros(out_shape, np.float32))
+    with pytest.raises(ModelError, match=message) as ei:
+        Detector(str(p), DetectorConfig(num_classes=nc))
+    assert str(p) in str(ei.value)
+    assert "\n" not in str(ei.value)
+
+
+def test_a_class_count_in_the_metadata_that_differs_from_the_configuration_is_refused(tmp_path: Path) -> None:
+    p = _const_model(
+        tmp_path / "m.onnx", [1, 3, 384, 640], np.zeros((1, 6, 50), np.float32), names="{0: 'a', 1: 'b'}"
+    )
+    with pytest.raises(
+        ModelError,
+        match=r"m.onnx: the model's metadata names 2 classes but "
+        r"detector.num_classes is 1",
+    ):
+        Detector(p, DetectorConfig())
+
+
+def test_a_missing_or_unreadable_model_file_is_a_model_error(tmp_path: Path) -> None:
+    with pytest.raises(ModelError, match=r"nope.onnx: detector model not found"):
+        Detector(str(tmp_path / "nope.onnx"), DetectorConfig())
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"not a model at all")
+    with pytest.raises(ModelError, match=r"junk.onnx: not a loadable ONNX model"):
+        Detector(junk, DetectorConfig())
+
+
+def test_an_ultralytics_style_dota_export_with_15_classes_works_unchanged(tmp_path: Path) -> None:
+    # yolov8n-obb.pt exported by ultralytics: images (1, 3, 640, 640) -> output0 (1, 20, 8400), names metadata
+    out = np.zeros((1, 20, 8400), np.float32)
+    out[0, :4, 7] = (320.0, 320.0, 100.0, 10.0)
+    out[0, 4 + 9, 7] = 0.9  # class 9
+    out[0, 4 + 15, 7] = -0.3  # angle
+    names = "{" + ", ".join(f"{i}: 'c{i}'" for i in range(15)) + "}"
+    p = _const_model(tmp_path / "yolov8n-obb.onnx", [1, 3, 640, 640], out, names=names, imgsz="[640, 640]")
+    det = Detector(str(p), DetectorConfig(num_classes=15, class_id=9))
+    assert det.input_size == (640, 640)
+    (b,) = det.detect(_frame())
+    s = 848 / 640  # 848x480 -> 640x362, padded 139 px top
+    assert (b.cx_px, b.cy_px) == pytest.approx((320 * s, (320 - 139) * s), abs=1e-3)
+    assert (b.length_px, b.width_px, b.angle_rad) == pytest.approx((100 * s, 10 * s, -0.3), abs=1e-4)
+    assert Detector(str(p), DetectorConfig(num_classes=15, class_id=3)).detect(_frame()) == []

@@ -1,0 +1,376 @@
+"""Train RB-YOLOv8-OBB (or the C2f baseline) on CPU from an ultralytics-OBB-format data set.
+
+Images are letterboxed once, at load, to the deployment input (848x480 -> 640x384, the runtime's rule), so
+objects have exactly the size the deployed model sees; training then uses random ``--crop`` squares of those
+(biased toward containing a sleeve, the rest anywhere, which gives negatives), flips and colour jitter. The
+schedule is time-based: the learning rate follows a cosine over ``--minutes`` of wall time (or ``--iters``
+iterations when given), with warm-up; weights are averaged (EMA) and the EMA model is what is saved,
+validated and exported. ``last.pt`` is written every ``--save-every-min`` minutes and ``best.pt`` whenever the
+quick validation mAP@0.5 improves; progress lines go to stdout.
+
+    python tools/train_detector.py --data /work/det/train --val /work/det/val --out runs/rep \\
+        --block rep --width 0.125 --depth 0.33 --head-ch 32 --minutes 60
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from copy import deepcopy
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from loss import OBBLoss
+from rbyolo import ModelSpec, OBBModel, count_parameters
+
+from companion.dataset import read_labels
+from companion.domain import OrientedBox
+from companion.evaluation.detector_eval import evaluate
+from companion.infer.decode import decode_obb, letterbox, rotated_nms, to_oriented_boxes
+
+__all__ = ["load_split", "main", "train"]
+
+PAD = 114
+
+
+def load_split(
+    root: str | Path, in_w: int = 640, in_h: int = 384, limit: int | None = None
+) -> tuple[list[np.ndarray], list[np.ndarray], list[str], list[list[OrientedBox]]]:
+    """Letterboxed images (in_h, in_w, 3) BGR, their boxes (M, 5) in input pixels, names, original boxes."""
+    root = Path(root)
+    paths = sorted((root / "images").glob("*.png"))
+    if limit:
+        paths = paths[:limit]
+    imgs, boxes, names, orig = [], [], [], []
+    for p in paths:
+        im = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if im is None:
+            raise SystemExit(f"{p}: cannot read image")
+        h, w = im.shape[:2]
+        lab = read_labels(root / "labels" / f"{p.stem}.txt", w, h)
+        lbim, lb = letterbox(im, in_w, in_h)
+        bx = np.array(
+            [
+                [
+                    b.cx_px * lb.scale + lb.pad_x,
+                    b.cy_px * lb.scale + lb.pad_y,
+                    b.length_px * lb.scale,
+                    b.width_px * lb.scale,
+                    b.angle_rad,
+                ]
+                for _, b in lab
+            ],
+            dtype=np.float32,
+        ).reshape(-1, 5)
+        imgs.append(lbim)
+        boxes.append(bx)
+        names.append(p.stem)
+        orig.append([b for _, b in lab])
+    return imgs, boxes, names, orig
+
+
+def _corners(b: np.ndarray) -> np.ndarray:
+    c, s = math.cos(float(b[4])), math.sin(float(b[4]))
+    ux = np.array([c, s]) * b[2] / 2
+    uy = np.array([-s, c]) * b[3] / 2
+    ctr = b[:2].astype(np.float64)
+    return np.stack([ctr - ux - uy, ctr + ux - uy, ctr + ux + uy, ctr - ux + uy]).astype(np.float32)
+
+
+def _clip_boxes(bx: np.ndarray, x0: float, y0: float, size: int) -> np.ndarray:
+    """Boxes shifted into a crop; boxes cut by the crop edge become the rectangle of their visible part."""
+    out = []
+    rect = np.array([[0, 0], [size, 0], [size, size], [0, size]], np.float32)
+    for b in bx:
+        bb = b.copy()
+        bb[0] -= x0
+        bb[1] -= y0
+        cs = _corners(bb)
+        if cs.min() >= 0 and cs.max() <= size:
+            out.append(bb)
+            continue
+        area, poly = cv2.intersectConvexConvex(cs, rect)
+        full = float(bb[2] * bb[3])
+        if poly is None or area <= 0 or full <= 0 or area / full < 0.25:
+            continue
+        (cx, cy), (w, h), a = cv2.minAreaRect(poly.reshape(-1, 2))
+        ob = OrientedBox.from_sides(cx, cy, w, h, math.radians(a))
+        if ob.length_px < 6:
+            continue
+        out.append(
+            np.array([ob.cx_px, ob.cy_px, ob.length_px, max(ob.width_px, 1.0), ob.angle_rad], np.float32)
+        )
+    return np.array(out, np.float32).reshape(-1, 5)
+
+
+def sample_batch(
+    rng: np.random.Generator,
+    imgs: list[np.ndarray],
+    boxes: list[np.ndarray],
+    batch: int,
+    crop: int,
+    pos_frac: float = 0.8,
+) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    xs, ts = [], []
+    for _ in range(batch):
+        i = int(rng.integers(len(imgs)))
+        im, bx = imgs[i], boxes[i]
+        H, W = im.shape[:2]
+        if len(bx) and rng.random() < pos_frac:
+            b = bx[int(rng.integers(len(bx)))]
+            cs = _corners(b)
+            lo, hi = cs.min(0), cs.max(0)
+            ext = hi - lo
+            x0s, y0s = [], []
+            for k, lim in ((0, W), (1, H)):
+                if ext[k] < crop - 8:
+                    a_, b_ = hi[k] - crop + 4, lo[k] - 4
+                else:
+                    a_, b_ = (lo[k] + hi[k]) / 2 - crop * 0.75, (lo[k] + hi[k]) / 2 - crop * 0.25
+                a_, b_ = max(a_, -crop * 0.1), min(b_, lim - crop * 0.9)
+                v = float(rng.uniform(a_, b_)) if b_ > a_ else float((a_ + b_) / 2)
+                (x0s if k == 0 else y0s).append(v)
+            x0, y0 = round(x0s[0]), round(y0s[0])
+        else:
+            x0 = int(rng.integers(-crop // 10, max(W - crop + crop // 10, 1)))
+            y0 = int(rng.integers(-crop // 10, max(H - crop + crop // 10, 1)))
+        canvas = np.full((crop, crop, 3), PAD, np.uint8)
+        sx0, sy0 = max(x0, 0), max(y0, 0)
+        sx1, sy1 = min(x0 + crop, W), min(y0 + crop, H)
+        if sx1 > sx0 and sy1 > sy0:
+            canvas[sy0 - y0 : sy1 - y0, sx0 - x0 : sx1 - x0] = im[sy0:sy1, sx0:sx1]
+        t = _clip_boxes(bx, x0, y0, crop) if len(bx) else np.zeros((0, 5), np.float32)
+        if rng.random() < 0.5:  # horizontal flip
+            canvas = canvas[:, ::-1]
+            t[:, 0] = crop - t[:, 0]
+            t[:, 4] = -t[:, 4]
+        if rng.random() < 0.5:  # vertical flip
+            canvas = canvas[::-1]
+            t[:, 1] = crop - t[:, 1]
+            t[:, 4] = -t[:, 4]
+        xs.append(np.ascontiguousarray(canvas[:, :, ::-1]))  # BGR -> RGB
+        ts.append(torch.from_numpy(t.copy()))
+    x = torch.from_numpy(np.stack(xs)).permute(0, 3, 1, 2).float().div_(255.0)
+    # colour jitter: per-image gain and per-channel tint, contrast around the mean
+    g = torch.from_numpy(rng.uniform(0.7, 1.3, (batch, 1, 1, 1)).astype(np.float32))
+    tint = torch.from_numpy(rng.uniform(0.92, 1.08, (batch, 3, 1, 1)).astype(np.float32))
+    con = torch.from_numpy(rng.uniform(0.75, 1.25, (batch, 1, 1, 1)).astype(np.float32))
+    m = x.mean((1, 2, 3), keepdim=True)
+    x = ((x - m) * con + m) * g * tint
+    return x.clamp_(0, 1), ts
+
+
+class EMA:
+    def __init__(self, model: OBBModel, decay: float = 0.9999, tau: float = 2000.0) -> None:
+        self.ema = deepcopy(model).eval()
+        for p in self.ema.parameters():
+            p.requires_grad_(False)
+        self.decay, self.tau, self.updates = decay, tau, 0
+
+    @torch.no_grad()
+    def update(self, model: OBBModel) -> None:
+        self.updates += 1
+        d = self.decay * (1 - math.exp(-self.updates / self.tau))
+        msd = model.state_dict()
+        for k, v in self.ema.state_dict().items():
+            if v.dtype.is_floating_point:
+                v.mul_(d).add_(msd[k].detach(), alpha=1 - d)
+            else:
+                v.copy_(msd[k])
+
+
+@torch.no_grad()
+def predict(
+    model: OBBModel, imgs: list[np.ndarray], conf: float = 0.01, iou: float = 0.5, max_det: int = 50
+) -> list[np.ndarray]:
+    """Letterboxed BGR images -> per image (K, 6) detections in input pixels (after NMS)."""
+    model.eval()
+    out = []
+    for i in range(0, len(imgs), 8):
+        x = torch.from_numpy(np.stack([im[:, :, ::-1] for im in imgs[i : i + 8]]).copy())
+        x = x.permute(0, 3, 1, 2).float().div_(255.0)
+        y = model(x).numpy()
+        for r in y:
+            d = decode_obb(r[None], model.spec.nc, 0, conf, max_candidates=200)
+            out.append(rotated_nms(d, iou, max_det))
+    return out
+
+
+def quick_val(model: OBBModel, val: tuple[Any, ...], score_threshold: float = 0.35) -> dict[str, float]:
+    imgs, _, _, orig = val
+    from companion.infer.decode import letterbox_params
+
+    lb = letterbox_params(848, 480, imgs[0].shape[1], imgs[0].shape[0])
+    dets = [to_oriented_boxes(d, lb) for d in predict(model, imgs)]
+    ev = evaluate(dets, orig, score_threshold)
+    return {"map50": ev.map50, "precision": ev.precision, "recall": ev.recall}
+
+
+def save(path: Path, model: OBBModel, ema: EMA, info: dict[str, Any]) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(
+        {
+            "spec": model.spec.to_dict(),
+            "model": model.state_dict(),
+            "ema": ema.ema.state_dict(),
+            "info": info,
+        },
+        str(tmp),
+    )
+    tmp.replace(path)
+
+
+def train(args: argparse.Namespace) -> dict[str, Any]:
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    imgs, boxes, _, _ = load_split(args.data, limit=args.limit)
+    val = load_split(args.val, limit=args.val_limit) if args.val else None
+    print(
+        f"loaded {len(imgs)} train images ({sum(len(b) for b in boxes)} boxes)"
+        f"{f', {len(val[0])} val images' if val else ''} in {time.time() - t0:.0f} s",
+        flush=True,
+    )
+    spec = ModelSpec(block=args.block, width=args.width, depth=args.depth, head_ch=args.head_ch)
+    model = OBBModel(spec).train()
+    if args.init:  # continue from a checkpoint's EMA weights (same spec required)
+        ck = torch.load(str(args.init), map_location="cpu", weights_only=False)
+        if ModelSpec(**ck["spec"]) != spec:
+            raise SystemExit(f"{args.init}: checkpoint spec {ck['spec']} differs from {spec}")
+        model.load_state_dict(ck["ema"] if ck.get("ema") is not None else ck["model"])
+        print(f"initialised from {args.init} ({ck.get('info', {}).get('iterations', '?')} iterations)", flush=True)
+    print(f"model {spec} params {count_parameters(model)}", flush=True)
+    ema = EMA(model)
+    crit = OBBLoss(model)
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        (decay if p.ndim == 4 and "bn" not in name else no_decay).append(p)
+    opt = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": args.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        lr=args.lr,
+        betas=(0.9, 0.999),
+    )
+    budget_s = args.minutes * 60.0
+    t_start = time.time()
+    last_save = last_val = t_start
+    best = -1.0
+    it = 0
+    hist: dict[str, float] = {}
+    info: dict[str, Any] = {"args": vars(args), "iterations": 0}
+    while True:
+        elapsed = time.time() - t_start
+        frac = it / args.iters if args.iters else elapsed / budget_s
+        if frac >= 1.0:
+            break
+        lr = args.lr * (args.lrf + (1 - args.lrf) * 0.5 * (1 + math.cos(math.pi * frac)))
+        if it < args.warmup:
+            lr *= (it + 1) / args.warmup
+        for g in opt.param_groups:
+            g["lr"] = lr
+        x, tg = sample_batch(rng, imgs, boxes, args.batch, args.crop)
+        model.train()
+        loss, parts = crit(model(x), tg)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        opt.step()
+        ema.update(model)
+        it += 1
+        for k, v in {"loss": float(loss) / args.batch, **parts}.items():
+            hist[k] = 0.98 * hist.get(k, v) + 0.02 * v
+        now = time.time()
+        if it % args.log_every == 0:
+            print(
+                f"it {it} t {(now - t_start) / 60:.1f} min lr {lr:.5f} "
+                + " ".join(f"{k} {v:.4f}" for k, v in hist.items()),
+                flush=True,
+            )
+        info = {
+            "args": vars(args),
+            "iterations": it,
+            "elapsed_s": now - t_start,
+            "loss": dict(hist),
+            "best_map50": best,
+        }
+        if val is not None and (now - last_val >= args.val_every_min * 60):
+            m = quick_val(ema.ema, val)
+            last_val = time.time()
+            print(
+                f"val it {it} t {(now - t_start) / 60:.1f} min map50 {m['map50']:.4f} "
+                f"P {m['precision']:.3f} R {m['recall']:.3f}",
+                flush=True,
+            )
+            if m["map50"] > best:
+                best = m["map50"]
+                info["best_map50"] = best
+                save(out / "best.pt", model, ema, {**info, "val": m})
+        if now - last_save >= args.save_every_min * 60:
+            save(out / "last.pt", model, ema, info)
+            last_save = now
+    save(out / "last.pt", model, ema, info)
+    if val is not None:
+        m = quick_val(ema.ema, val)
+        print(
+            f"val final it {it} map50 {m['map50']:.4f} P {m['precision']:.3f} R {m['recall']:.3f}", flush=True
+        )
+        if m["map50"] >= best:
+            best = m["map50"]
+            save(out / "best.pt", model, ema, {**info, "val": m, "best_map50": best})
+    elif not (out / "best.pt").exists():
+        save(out / "best.pt", model, ema, info)
+    print(
+        f"done {it} iterations in {(time.time() - t_start) / 60:.1f} min, best val map50 {best:.4f}",
+        flush=True,
+    )
+    (out / "train_info.json").write_text(json.dumps({**info, "best_map50": best}, indent=1, default=str))
+    return info
+
+
+def build_argparser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True, help="training set (images/, labels/)")
+    ap.add_argument("--val", default=None, help="validation set for the quick mAP (optional)")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--block", default="rep", choices=("rep", "c2f"))
+    ap.add_argument("--width", type=float, default=0.125)
+    ap.add_argument("--depth", type=float, default=0.33)
+    ap.add_argument("--head-ch", type=int, default=32)
+    ap.add_argument("--minutes", type=float, default=60.0, help="wall-time budget (cosine schedule over it)")
+    ap.add_argument("--iters", type=int, default=0, help="iteration budget instead of --minutes")
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--crop", type=int, default=320)
+    ap.add_argument("--lr", type=float, default=0.002)
+    ap.add_argument("--lrf", type=float, default=0.02, help="final lr as a fraction of --lr")
+    ap.add_argument("--weight-decay", type=float, default=0.0005)
+    ap.add_argument("--warmup", type=int, default=200)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--init", default=None, help="start from this checkpoint's (EMA) weights")
+    ap.add_argument("--limit", type=int, default=None, help="use only the first N training images")
+    ap.add_argument("--val-limit", type=int, default=150)
+    ap.add_argument("--val-every-min", type=float, default=6.0)
+    ap.add_argument("--save-every-min", type=float, default=3.0)
+    ap.add_argument("--log-every", type=int, default=25)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    train(build_argparser().parse_args(argv))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
