@@ -70,7 +70,9 @@ def bench(tmp_path: Path) -> Iterator[dict[str, object]]:
         vs = _spawn(["vehicle-sim", "--scenario", scenario, "--mavlink", f"udpin:127.0.0.1:{p1}",
                      "--mavlink", f"udpin:127.0.0.1:{p2}"], env, tmp_path / "vehicle.log")
         procs.append(vs)
+        # 10 fps and a 1 s staleness limit: the test must also pass on a busy 2-core CI machine
         cfg = {"camera": {"source": "synthetic", "scenario": scenario, "fps": 10},
+               "guidance": {"frame_stale_s": 1.0},
                "mavlink": {"url": f"udpout:127.0.0.1:{p1}"}, "log_level": "info"}
         cfg_path = tmp_path / "config.yaml"
         cfg_path.write_text(yaml.safe_dump(cfg))

@@ -33,6 +33,9 @@ def resolve_config(path: str | None) -> Config:
 
 
 def _run(args: argparse.Namespace) -> int:
+    import faulthandler
+
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 PID`: every thread's stack to stderr
     cfg = resolve_config(args.config)
     if args.log_level is None:
         logging.getLogger().setLevel(getattr(logging, cfg.log_level.upper()))
