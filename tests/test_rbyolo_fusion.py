@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
+torch.set_num_threads(1)  # the CI box and this one are small and shared; 1 thread is fastest there
 onnx = pytest.importorskip("onnx")
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))

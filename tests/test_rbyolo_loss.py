@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 torch = pytest.importorskip("torch")
+torch.set_num_threads(1)  # the CI box and this one are small and shared; 1 thread is fastest there
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
 
