@@ -17,6 +17,7 @@ log = logging.getLogger(__name__)
 class Notifier:
     def __init__(self, address: str | None = None) -> None:
         addr = address if address is not None else os.environ.get("NOTIFY_SOCKET")
+        self.dropped = 0  # messages not sent because the receiver's queue was full
         self._sock: socket.socket | None = None
         self._addr: str | bytes | None = None
         if addr:
@@ -25,6 +26,9 @@ class Notifier:
             else:
                 self._addr = addr
             self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            # Never block the event loop: a unix datagram send blocks while the receiver's queue is full
+            # (a systemd that is busy, or a test that stopped reading); then the message is dropped.
+            self._sock.setblocking(False)
 
     @property
     def enabled(self) -> bool:
@@ -36,6 +40,9 @@ class Notifier:
         try:
             self._sock.sendto("\n".join(fields).encode(), self._addr)
             return True
+        except BlockingIOError:
+            self.dropped += 1
+            return False
         except OSError as err:
             log.warning("sd_notify failed: %s", err)
             return False

@@ -14,6 +14,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -37,21 +38,35 @@ def _free_udp_port() -> int:
 
 
 class Notify:
+    """The systemd side of NOTIFY_SOCKET: reads continuously (as systemd does) in a thread."""
+
     def __init__(self, path: Path) -> None:
         self.path = str(path)
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.sock.bind(self.path)
         self.sock.settimeout(0.2)
         self.messages: list[str] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        while not self._stop.is_set():
+            with contextlib.suppress(TimeoutError, OSError):
+                self.messages.append(self.sock.recv(4096).decode())
 
     def wait_for(self, needle: str, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if any(needle in m for m in self.messages):
+            if any(needle in m for m in list(self.messages)):
                 return True
-            with contextlib.suppress(TimeoutError):
-                self.messages.append(self.sock.recv(4096).decode())
-        return any(needle in m for m in self.messages)
+            time.sleep(0.05)
+        return any(needle in m for m in list(self.messages))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        self.sock.close()
 
 
 def _spawn(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen[bytes]:
@@ -62,6 +77,7 @@ def _spawn(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen[
 @pytest.fixture
 def bench(tmp_path: Path) -> Iterator[dict[str, object]]:
     procs: list[subprocess.Popen[bytes]] = []
+    notifies: list[Notify] = []
 
     def start(scenario: str) -> dict[str, object]:
         p1, p2 = _free_udp_port(), _free_udp_port()
@@ -81,9 +97,12 @@ def bench(tmp_path: Path) -> Iterator[dict[str, object]]:
         env_d.pop("WATCHDOG_PID")
         d = _spawn(["run", "--config", str(cfg_path)], env_d, tmp_path / "daemon.log")
         procs.append(d)
+        notifies.append(notify)
         return {"daemon": d, "notify": notify, "gcs_url": f"udpout:127.0.0.1:{p2}", "log": tmp_path / "daemon.log"}
 
     yield {"start": start}
+    for n in notifies:
+        n.close()
     for p in procs:
         if p.poll() is None:
             p.send_signal(signal.SIGTERM)

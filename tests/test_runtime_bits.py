@@ -75,3 +75,19 @@ def test_notifier_without_socket_is_a_no_op(monkeypatch):
     monkeypatch.delenv("NOTIFY_SOCKET", raising=False)
     n = Notifier()
     assert not n.enabled and not n.ready()
+
+
+def test_notifier_never_blocks_when_the_receiver_stops_reading(tmp_path: Path):
+    """A unix datagram send blocks while the receiver's queue is full; the notifier must drop instead."""
+    import time
+
+    path = str(tmp_path / "full.sock")
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    srv.bind(path)  # never read
+    n = Notifier(path)
+    t0 = time.monotonic()
+    sent = sum(n.watchdog() for _ in range(5000))
+    assert time.monotonic() - t0 < 2.0
+    assert sent < 5000 and n.dropped == 5000 - sent
+    n.close()
+    srv.close()
