@@ -66,10 +66,9 @@ async def _bench(cfg: Config, detector_kind: str, guidance_cls: type[Guidance] =
         stop.set()
 
     try:
-        async with link:
-            async with asyncio.TaskGroup() as tg:
-                tg.create_task(operator())
-                out["status"] = await daemon.run(stop)
+        async with link, asyncio.TaskGroup() as tg:
+            tg.create_task(operator())
+            out["status"] = await daemon.run(stop)
     finally:
         await ep.close()
     return out
