@@ -155,19 +155,10 @@ def open_recording(path: str | Path, cfg: CameraConfig | None = None, *,
                    rate: float | None = None) -> BaseSource:
     """The source for a recording file, chosen by its content: MCAP -> ``McapSource`` (topics from ``cfg``);
     RealSense .bag (ROS 1) / .db3 (ROS 2 SQLite) -> ``RealSenseSource``. Not yet open."""
-    from companion.camera.mcap_source import MCAP_MAGIC, McapSource
+    from companion.camera.mcap_source import MCAP_MAGIC, McapSource, read_file_head
     from companion.camera.mcap_writer import FrameTopics
 
-    p = Path(path)
-    if not p.exists():
-        raise RecordingError(f"{p}: no such file")
-    if not p.is_file():
-        raise RecordingError(f"{p}: not a file")
-    try:
-        with open(p, "rb") as f:
-            head = f.read(16)
-    except OSError as err:
-        raise RecordingError(f"{p}: cannot read: {err.strerror or err}") from err
+    p, head = read_file_head(path, 16)
     cam = cfg or CameraConfig()
     if head.startswith(MCAP_MAGIC):
         return McapSource(p, FrameTopics.from_config(cam), rate=rate)

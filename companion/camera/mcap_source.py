@@ -52,8 +52,8 @@ class RecordingTruncatedError(RecordingError):
                          f"{frames_read} frames read before it")
 
 
-def check_mcap_file(path: str | os.PathLike[str]) -> Path:
-    """Raise ``RecordingError`` unless ``path`` is a readable file that starts with the MCAP magic."""
+def read_file_head(path: str | os.PathLike[str], n: int) -> tuple[Path, bytes]:
+    """The first ``n`` bytes of a recording file; ``RecordingError`` (one line) if it is missing or unreadable."""
     p = Path(path)
     if not p.exists():
         raise RecordingError(f"{p}: no such file")
@@ -61,9 +61,14 @@ def check_mcap_file(path: str | os.PathLike[str]) -> Path:
         raise RecordingError(f"{p}: not a file")
     try:
         with open(p, "rb") as f:
-            head = f.read(len(MCAP_MAGIC))
+            return p, f.read(n)
     except OSError as err:
         raise RecordingError(f"{p}: cannot read: {err.strerror or err}") from err
+
+
+def check_mcap_file(path: str | os.PathLike[str]) -> Path:
+    """Raise ``RecordingError`` unless ``path`` is a readable file that starts with the MCAP magic."""
+    p, head = read_file_head(path, len(MCAP_MAGIC))
     if head != MCAP_MAGIC:
         what = "empty" if not head else f"starts with {head[:8]!r}"
         raise RecordingError(f"{p}: not an MCAP file ({what})")
