@@ -28,7 +28,7 @@ from companion.camera.synthetic import SyntheticSource
 from companion.config import Config
 from companion.daemon import Daemon
 from companion.domain import ApproachState
-from companion.geometry import quat_from_euler, quat_to_matrix, wrap_half_pi
+from companion.geometry import quat_from_euler, quat_to_matrix, wrap_half_pi, yaw_from_quat
 from companion.mavlink.gcs import GcsClient
 from companion.mavlink.link import MavLink
 from companion.pipeline import BoxDetector, Perception
@@ -175,8 +175,7 @@ async def _run_one(run: Run, cfg: Config, detector: BoxDetector | str, record_pa
                 p, q = vehicle.true_pose()
                 pd = _dock_point_ned(np.asarray(p), q, dock_body)
                 t = time.monotonic() - t_arm
-                traj.append((t, float(pd[0]), float(pd[1]), float(pd[2]), math.atan2(
-                    2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))))
+                traj.append((t, float(pd[0]), float(pd[1]), float(pd[2]), yaw_from_quat(q)))
                 min_clear = min(min_clear, float(sleeve[2] - pd[2]))
                 st = daemon.state
                 seen_active |= st is not ApproachState.IDLE
@@ -202,7 +201,7 @@ async def _run_one(run: Run, cfg: Config, detector: BoxDetector | str, record_pa
     p, q = vehicle.true_pose()
     final = _dock_point_ned(np.asarray(p), q, dock_body)
     err = final - ideal
-    yaw = math.atan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
+    yaw = yaw_from_quat(q)
     yaw_err = wrap_half_pi(yaw - run.sleeve.yaw_rad)
     yaw_err_deg = math.degrees(yaw_err)
     if yaw_err_deg <= -90.0:
