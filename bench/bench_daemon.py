@@ -22,6 +22,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -47,8 +48,17 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def closed_loop(detector: str, record: Path) -> None:
+def _config(threads: int | None, rate_hz: float | None = None) -> Config:
     cfg = Config()
+    if threads is not None:
+        cfg = replace(cfg, detector=replace(cfg.detector, threads=threads))
+    if rate_hz is not None:
+        cfg = replace(cfg, guidance=replace(cfg.guidance, rate_hz=rate_hz))
+    return cfg
+
+
+def closed_loop(detector: str, record: Path, threads: int | None, rate_hz: float | None) -> None:
+    cfg = _config(threads, rate_hz)
     det: object = detector
     if detector == "model":
         from companion.infer.detector import Detector
@@ -56,7 +66,8 @@ def closed_loop(detector: str, record: Path) -> None:
         det = Detector(None, cfg.detector)
     res = asyncio.run(run_scenario(load_scenario("paper-table5"), cfg, det, str(record), only=["table5-1"]))
     r = res.runs[0]
-    print(f"closed loop ({detector}): success {r.success}, detector {r.detector_fps:.1f} fps "
+    print(f"closed loop ({detector}, {cfg.detector.threads} onnxruntime thread(s), "
+          f"{cfg.guidance.rate_hz:g} Hz tick): success {r.success}, detector {r.detector_fps:.1f} fps "
           f"(mean inference {r.mean_infer_ms:.1f} ms), setpoints {r.setpoint_rate_hz:.2f} Hz, "
           f"setpoint jitter p99 {r.setpoint_jitter_p99_ms:.1f} ms, "
           f"frame-to-setpoint p50 {r.frame_to_setpoint_ms_p50:.0f} ms p99 {r.frame_to_setpoint_ms_p99:.0f} ms "
@@ -64,8 +75,8 @@ def closed_loop(detector: str, record: Path) -> None:
           f"{r.capture_to_setpoint_ms_p99:.0f} ms)")
 
 
-def replay_speed(record: Path, detector: str) -> None:
-    cfg = Config()
+def replay_speed(record: Path, detector: str, threads: int | None) -> None:
+    cfg = _config(threads)
     if detector == "model":
         from companion.infer.detector import Detector
 
@@ -134,14 +145,18 @@ def main() -> None:
     ap.add_argument("--detector", choices=("model", "oracle"), default="model")
     ap.add_argument("--skip-memory", action="store_true")
     ap.add_argument("--memory-only", action="store_true")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="onnxruntime threads of the detector (default: the configuration's)")
+    ap.add_argument("--rate-hz", type=float, default=None,
+                    help="guidance tick / setpoint rate (default: the configuration's)")
     ap.add_argument("--model", default=None, help="ONNX model for the memory run (default: the shipped one)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         rec = tmp / "run.mcap"
         if not args.memory_only:
-            closed_loop(args.detector, rec)
-            replay_speed(rec, args.detector)
+            closed_loop(args.detector, rec, args.threads, args.rate_hz)
+            replay_speed(rec, args.detector, args.threads)
         if not args.skip_memory:
             memory(args.minutes, tmp, args.model)
 

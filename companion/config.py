@@ -74,7 +74,7 @@ class DetectorConfig:
     nms_iou: float = _f(0.5, 0.0, 1.0)
     num_classes: int = _f(1, 1, 1000)
     class_id: int = _f(0, 0, 999, doc="the class that is the splicing sleeve")
-    threads: int = _f(2, 1, 64)
+    threads: int = _f(1, 1, 64, doc="onnxruntime intra-op threads (1 leaves a core to the camera and the loop)")
     max_detections: int = _f(20, 1, 1000)
 
 
@@ -101,7 +101,7 @@ class LocalizationConfig:
 
 @dataclass(frozen=True)
 class GuidanceConfig:
-    rate_hz: float = _f(20.0, 2.5, 100.0, doc="setpoint stream rate (PX4 needs > 2 Hz)")
+    rate_hz: float = _f(50.0, 2.5, 100.0, doc="guidance tick and setpoint stream rate (PX4 needs > 2 Hz)")
     dock_height_m: float = _f(1.0, 0.3, 10.0)
     delta_m: float = _f(0.5, 0.0, 10.0, doc="the mid waypoint is dock_height_m + delta_m above the sleeve")
     dock_point_body_m: tuple[float, ...] = _f((0.0, 0.0, 0.0), length=3,

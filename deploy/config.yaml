@@ -8,10 +8,10 @@ camera:
   R_body_cam: [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
   t_body_cam_m: [0.10, 0.0, 0.08]
 detector:
-  threads: 2                 # onnxruntime intra-op threads
+  threads: 1                 # onnxruntime intra-op threads (1 leaves a core to the camera and the loop)
   score_threshold: 0.35
 guidance:
-  rate_hz: 20
+  rate_hz: 50
   dock_height_m: 1.0
   delta_m: 0.5
   min_clearance_m: 0.9

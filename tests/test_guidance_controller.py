@@ -155,7 +155,7 @@ def test_target_lost_mid_approach_holds_then_aborts_then_climbs_and_goes_idle() 
     f = Flight()
     f.tick(OperatorCommand.ARM)
     f.until(S.POSITION_ADJUST)
-    for _ in range(80):
+    for _ in range(round(4.0 * CFG.rate_hz)):  # 4 s into the approach: below the abort height
         f.tick()
     frozen = f.log[-1].setpoint
     assert frozen is not None

@@ -207,8 +207,8 @@ def test_a_lost_target_freezes_the_command_with_zero_feed_forward(state: Approac
 
 
 def test_position_adjust_heads_for_the_mid_waypoint_and_altitude_adjust_for_the_dock() -> None:
-    pa = setpoint_for(ApproachState.POSITION_ADJUST, _ctx(last=Pose((3.0, 0.0, -3.001), 1.0)), 0, CFG)
-    aa = setpoint_for(ApproachState.ALTITUDE_ADJUST, _ctx(last=Pose((3.0, 0.0, -2.501), 1.0)), 0, CFG)
+    pa = setpoint_for(ApproachState.POSITION_ADJUST, _ctx(last=Pose((3.0, 0.0, -3.00005), 1.0)), 0, CFG)
+    aa = setpoint_for(ApproachState.ALTITUDE_ADJUST, _ctx(last=Pose((3.0, 0.0, -2.50005), 1.0)), 0, CFG)
     assert pa is not None and pa.p_ned_m == (3.0, 0.0, -3.0)
     assert aa is not None and aa.p_ned_m == (3.0, 0.0, -2.5)
 

@@ -120,7 +120,11 @@ def sample_batch(
     batch: int,
     crop: int,
     pos_frac: float = 0.8,
+    cut_frac: float = 0.0,
 ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """``pos_frac`` of the crops are placed on a sleeve: normally holding it whole; ``cut_frac`` of those
+    anywhere overlapping its bounding box instead, so the crop edge cuts it the way the left and right input
+    edges cut a sleeve at the image border (the label becomes its visible part, or none under 25 %)."""
     xs, ts = [], []
     for _ in range(batch):
         i = int(rng.integers(len(imgs)))
@@ -132,7 +136,13 @@ def sample_batch(
             lo, hi = cs.min(0), cs.max(0)
             ext = hi - lo
             x0s, y0s = [], []
+            cut = rng.random() < cut_frac
             for k, lim in ((0, W), (1, H)):
+                if cut:
+                    a_, b_ = max(lo[k] - crop + 8, -crop * 0.1), min(hi[k] - 8, lim - crop * 0.9)
+                    v = float(rng.uniform(a_, b_)) if b_ > a_ else float((a_ + b_) / 2)
+                    (x0s if k == 0 else y0s).append(v)
+                    continue
                 if ext[k] < crop - 8:
                     a_, b_ = hi[k] - crop + 4, lo[k] - 4
                 else:
@@ -237,7 +247,11 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    imgs, boxes, _, _ = load_split(args.data, limit=args.limit)
+    imgs, boxes = [], []
+    for root in args.data.split(","):  # several sets: comma-separated
+        im_, bx_, _, _ = load_split(root, limit=args.limit)
+        imgs += im_
+        boxes += bx_
     val = load_split(args.val, limit=args.val_limit) if args.val else None
     print(
         f"loaded {len(imgs)} train images ({sum(len(b) for b in boxes)} boxes)"
@@ -280,7 +294,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             lr *= (it + 1) / args.warmup
         for g in opt.param_groups:
             g["lr"] = lr
-        x, tg = sample_batch(rng, imgs, boxes, args.batch, args.crop)
+        x, tg = sample_batch(rng, imgs, boxes, args.batch, args.crop, cut_frac=args.cut_frac)
         model.train()
         loss, parts = crit(model(x), tg)
         opt.zero_grad(set_to_none=True)
@@ -341,7 +355,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
 
 def build_argparser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True, help="training set (images/, labels/)")
+    ap.add_argument("--data", required=True, help="training set (images/, labels/); several: comma-separated")
     ap.add_argument("--val", default=None, help="validation set for the quick mAP (optional)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--block", default="rep", choices=("rep", "c2f"))
@@ -352,6 +366,8 @@ def build_argparser() -> argparse.ArgumentParser:
     ap.add_argument("--iters", type=int, default=0, help="iteration budget instead of --minutes")
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--crop", type=int, default=320)
+    ap.add_argument("--cut-frac", type=float, default=0.0,
+                    help="share of sleeve crops placed to cut the sleeve at the crop edge (see sample_batch)")
     ap.add_argument("--lr", type=float, default=0.002)
     ap.add_argument("--lrf", type=float, default=0.02, help="final lr as a fraction of --lr")
     ap.add_argument("--weight-decay", type=float, default=0.0005)

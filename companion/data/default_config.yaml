@@ -20,7 +20,7 @@ camera:
   info_topic: /camera/camera/color/camera_info
   max_depth_m: 10.0
 detector: {model: null, score_threshold: 0.35, nms_iou: 0.5, num_classes: 1, class_id: 0,
-  threads: 2, max_detections: 20}
+  threads: 1, max_detections: 20}
 localization:
   roi_margin_px: 6.0
   roi_margin_frac: 0.15
@@ -40,7 +40,7 @@ localization:
   expected_length_m: [0.2, 2.0]
   expected_diameter_m: [0.01, 0.2]
 guidance:
-  rate_hz: 20.0
+  rate_hz: 50.0
   dock_height_m: 1.0
   delta_m: 0.5
   dock_point_body_m: [0.0, 0.0, 0.0]
