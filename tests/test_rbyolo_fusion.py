@@ -17,7 +17,7 @@ onnx = pytest.importorskip("onnx")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
 
 from export_onnx import export_model  # noqa: E402
-from rbyolo import ModelSpec, OBBModel, RepConv, count_parameters  # noqa: E402
+from rbyolo import DFL, ModelSpec, OBBModel, RepConv, count_parameters  # noqa: E402
 
 from companion.config import DetectorConfig  # noqa: E402
 from companion.infer.detector import Detector, shipped_model_path  # noqa: E402
@@ -36,6 +36,15 @@ def _randomised(block: str, seed: int = 0) -> OBBModel:
             mod.weight.data.copy_(torch.rand(n, generator=g) + 0.5)
             mod.bias.data.copy_(torch.rand(n, generator=g) * 0.4 - 0.2)
     return m.eval()
+
+
+def test_the_last_axis_dfl_equals_the_ultralytics_formulation() -> None:
+    dfl = DFL(16)
+    x = torch.randn(2, 64, 300, generator=torch.Generator().manual_seed(3)) * 4
+    out = dfl(x)
+    assert out.shape == (2, 4, 300)
+    assert torch.allclose(out, dfl.forward_reference(x), atol=1e-5)
+    assert float(out.min()) >= 0.0 and float(out.max()) <= 15.0
 
 
 def test_one_repconv_fuses_into_a_single_3x3_conv_with_identical_output() -> None:
@@ -134,8 +143,7 @@ def test_the_export_loads_in_the_runtime_detector_with_its_input_size(tmp_path: 
 
 def test_the_shipped_model_is_fused_small_and_in_the_obb_layout() -> None:
     path = shipped_model_path()
-    if not path.exists():
-        pytest.skip("no shipped model yet")
+    assert path.is_file(), f"{path}: the package ships its model"
     g = onnx.load(str(path))
     assert path.stat().st_size < 10 * 1024 * 1024
     assert not [n for n in g.graph.node if n.op_type == "BatchNormalization"]

@@ -224,6 +224,22 @@ class DFL(nn.Module):
         self.conv.weight.data[:] = torch.arange(reg_max, dtype=torch.float32).view(1, reg_max, 1, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 4 * reg_max, A) logits -> (B, 4, A) expected bin index per side.
+
+        The same values as ultralytics' ``conv(x.view(b, 4, R, a).transpose(2, 1).softmax(1))``, written as
+        a max-subtracted exp, two sums over the bin axis and a division: onnxruntime's Softmax over a
+        non-innermost axis cost 3.3 of the fused model's 20.6 ms (profiled, 1 thread); these elementwise ops
+        and reductions take 0.3 ms (a DFL-only graph: 2.9 ms -> 0.33 ms). The bin weights stay those of the
+        1x1 conv, so checkpoints are unchanged."""
+        b, _, a = x.shape
+        x = x.view(b, 4, self.reg_max, a)
+        e = (x - x.amax(2, keepdim=True)).exp()
+        w = self.conv.weight.view(1, 1, self.reg_max, 1)
+        out: torch.Tensor = (e * w).sum(2) / e.sum(2)
+        return out
+
+    def forward_reference(self, x: torch.Tensor) -> torch.Tensor:
+        """The ultralytics formulation, kept to test ``forward`` against."""
         b, _, a = x.shape
         out: torch.Tensor = self.conv(x.view(b, 4, self.reg_max, a).transpose(2, 1).softmax(1)).view(b, 4, a)
         return out
