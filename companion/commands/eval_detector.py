@@ -58,11 +58,15 @@ def _run(args: argparse.Namespace) -> int:
     print(
         f"{det.model_path.name} on {source}: {ev.n_images} images, {ev.n_truth} sleeves: "
         f"precision {ev.precision:.4f} recall {ev.recall:.4f} mAP@0.5 {ev.map50:.4f} "
-        f"(score >= {ev.score_threshold:g}, IoU >= {ev.iou_threshold:g})"
+        f"(score >= {ev.score_threshold:g}, IoU >= {ev.iou_threshold:g}; ultralytics' AP; COCO 101-point "
+        f"AP {ev.map50_coco:.4f})"
     )
     by: dict[str, Any] = d.get("by_distance") or {}  # type: ignore[assignment]
     for k, v in by.items():
         print(f"  {k}: {v['n_truth']} sleeves, recall {v['recall']:.3f}, mAP@0.5 {v['map50']:.3f}")
+    pos: dict[str, Any] = d.get("recall_by_position") or {}  # type: ignore[assignment]
+    for k, v in pos.items():
+        print(f"  {k} (box within 2 px of the image edge: border): {v['n_truth']} sleeves, recall {v['recall']:.3f}")
     if args.json:
         Path(args.json).write_text(json.dumps(d, indent=1))
         print(f"wrote {args.json}", file=sys.stdout)

@@ -8,6 +8,7 @@ integrated over 101 recall points. Precision and recall are reported at the oper
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
@@ -24,11 +25,13 @@ __all__ = [
     "EvalSample",
     "ImageResult",
     "average_precision",
+    "average_precision_coco",
     "evaluate",
     "evaluate_detector",
     "load_labelled_dir",
     "match_image",
     "synthetic_held_out",
+    "touches_border",
 ]
 
 F64 = npt.NDArray[np.float64]
@@ -67,6 +70,7 @@ class DetectionEval:
     score_threshold: float
     iou_threshold: float
     mean_iou_tp: float
+    map50_coco: float = float("nan")  # COCO 101-point AP (no credit for recall never reached)
     extra: dict[str, object] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, object]:
@@ -97,25 +101,44 @@ def match_image(
     return ImageResult(tuple(float(b.score) for b in d), tuple(tp), tuple(matched), tuple(ious), len(truths))
 
 
-def average_precision(scores: npt.ArrayLike, tp: npt.ArrayLike, n_truth: int) -> float:
-    """101-point interpolated AP (COCO / ultralytics 'interp')."""
+def _pr_curve(scores: npt.ArrayLike, tp: npt.ArrayLike, n_truth: int) -> tuple[F64, F64]:
     s = np.asarray(scores, dtype=np.float64)
-    t = np.asarray(tp, dtype=bool)
-    if n_truth == 0:
-        return float("nan")
-    if s.size == 0:
-        return 0.0
-    order = np.argsort(-s, kind="stable")
-    t = t[order]
+    t = np.asarray(tp, dtype=bool)[np.argsort(-s, kind="stable")]
     ctp = np.cumsum(t)
     cfp = np.cumsum(~t)
-    recall = ctp / n_truth
-    precision = ctp / np.maximum(ctp + cfp, 1)
+    return ctp / n_truth, ctp / np.maximum(ctp + cfp, 1)
+
+
+def average_precision(scores: npt.ArrayLike, tp: npt.ArrayLike, n_truth: int) -> float:
+    """AP exactly as ultralytics computes it (``compute_ap``, method 'interp'), so our figures compare with
+    the paper's: the precision envelope, with sentinels (0, 1) and (1, 0), linearly interpolated at 101
+    recall points and integrated with the trapezoid rule. Two known traits: a perfect detector scores
+    0.995, and the straight line from the last recall reached to (1, 0) credits recall never reached
+    (see ``average_precision_coco``)."""
+    if n_truth == 0:
+        return float("nan")
+    if np.asarray(scores).size == 0:
+        return 0.0
+    recall, precision = _pr_curve(scores, tp, n_truth)
     mrec = np.concatenate(([0.0], recall, [1.0]))
     mpre = np.concatenate(([1.0], precision, [0.0]))
     mpre = np.flip(np.maximum.accumulate(np.flip(mpre)))
     x = np.linspace(0, 1, 101)
     return float(np.trapezoid(np.interp(x, mrec, mpre), x))
+
+
+def average_precision_coco(scores: npt.ArrayLike, tp: npt.ArrayLike, n_truth: int) -> float:
+    """COCO's 101-point AP: the mean over recall r = 0, 0.01 .. 1 of the best precision at recall >= r,
+    zero where that recall is never reached. Stricter than ``average_precision``; reported beside it."""
+    if n_truth == 0:
+        return float("nan")
+    if np.asarray(scores).size == 0:
+        return 0.0
+    recall, precision = _pr_curve(scores, tp, n_truth)
+    env = np.flip(np.maximum.accumulate(np.flip(precision)))
+    idx = np.searchsorted(recall, np.linspace(0, 1, 101), side="left")
+    q = np.where(idx < recall.size, env[np.minimum(idx, recall.size - 1)], 0.0)
+    return float(q.mean())
 
 
 def evaluate(
@@ -133,6 +156,7 @@ def evaluate(
     ious = np.array([x for r in results for x in r.ious], dtype=np.float64)
     n_truth = sum(r.n_truth for r in results)
     ap = average_precision(scores, tp, n_truth)
+    ap_coco = average_precision_coco(scores, tp, n_truth)
     op = scores >= score_threshold
     tp_op = int(tp[op].sum())
     fp_op = int((~tp[op]).sum())
@@ -153,6 +177,7 @@ def evaluate(
         score_threshold=float(score_threshold),
         iou_threshold=float(iou_threshold),
         mean_iou_tp=mean_iou,
+        map50_coco=ap_coco,
     )
 
 
@@ -215,6 +240,19 @@ def synthetic_held_out(n: int = HELD_OUT_N, seed: int = HELD_OUT_SEED) -> list[E
     ]
 
 
+def touches_border(box: OrientedBox, width_px: int, height_px: int, margin_px: float = 2.0) -> bool:
+    """Whether a box reaches within ``margin_px`` of the image edge (a sleeve cut by the frame)."""
+    c, s = math.cos(box.angle_rad), math.sin(box.angle_rad)
+    hx = abs(c) * box.length_px / 2 + abs(s) * box.width_px / 2
+    hy = abs(s) * box.length_px / 2 + abs(c) * box.width_px / 2
+    return (
+        box.cx_px - hx < margin_px
+        or box.cy_px - hy < margin_px
+        or box.cx_px + hx > width_px - margin_px
+        or box.cy_px + hy > height_px - margin_px
+    )
+
+
 def evaluate_detector(
     detector: object, samples: Sequence[EvalSample], iou_threshold: float = 0.5, low_threshold: float = 0.01
 ) -> DetectionEval:
@@ -248,10 +286,15 @@ def evaluate_detector(
     if by:
         extra["by_distance"] = by
     misses = []
+    pos = {"border": [0, 0], "interior": [0, 0]}  # [n_truth, found]
     for s, d in zip(samples, dets, strict=True):
         r = match_image([b for b in d if b.score >= thr], s.truths, iou_threshold)
         hit = set(r.matched_truth)
+        h_px, w_px = s.color_bgr.shape[:2]
         for j, t in enumerate(s.truths):
+            where = "border" if touches_border(t, w_px, h_px) else "interior"
+            pos[where][0] += 1
+            pos[where][1] += int(j in hit)
             if j not in hit:
                 misses.append(
                     {
@@ -261,5 +304,8 @@ def evaluate_detector(
                         "width_px": round(t.width_px, 1),
                     }
                 )
+    extra["recall_by_position"] = {
+        k: {"n_truth": n, "recall": (f / n) if n else float("nan")} for k, (n, f) in pos.items()
+    }
     extra["misses"] = misses[:50]
     return DetectionEval(**{**ev.__dict__, "extra": extra})
