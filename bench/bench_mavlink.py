@@ -2,11 +2,12 @@
 
     /work/venv/bin/python bench/bench_mavlink.py [--seconds 10] [--work-ms 50]
 
-1. Jitter. A ``MavLink`` streams setpoints at 20 Hz (absolute-deadline loop, as the guidance task does)
+1. Jitter. A ``MavLink`` streams setpoints at ``guidance.rate_hz`` (default 50 Hz; ``--rate-hz``), in an
+   absolute-deadline loop as the guidance task does,
    to a ``VehicleEndpoint`` running in a second thread with its own event loop (standing in for PX4; its 50 Hz
    telemetry is decoded by the link meanwhile). In the link's loop a frame task runs ~``work_ms`` of
    numpy/cv2 work per frame through ``asyncio.to_thread``, back to back. Reported: p50/p99/max of
-   |interval - 50 ms| between consecutive sends (sender clock) and between arrivals at the vehicle.
+   |interval - period| between consecutive sends (sender clock) and between arrivals at the vehicle.
 2. Decode rate. Pre-encoded LOCAL_POSITION_NED / ATTITUDE_QUATERNION / HEARTBEAT datagrams go through the
    link's receive path (decode + handling, no socket), then the same over real loopback UDP from a sender
    thread. Reported: messages per second.
@@ -27,12 +28,13 @@ import time
 import cv2
 import numpy as np
 
+from companion.config import Config
 from companion.domain import Setpoint
 from companion.mavlink import MavLink
 from companion.mavlink.codec import Codec
 from companion.sim.vehicle import KinematicVehicle, VehicleEndpoint
 
-RATE_HZ = 20.0
+RATE_HZ = Config().guidance.rate_hz
 
 
 def frame_work(work_ms: float, img: np.ndarray) -> float:
@@ -80,7 +82,7 @@ class VehicleThread(threading.Thread):
                 await asyncio.sleep(0.05)
 
 
-async def jitter(seconds: float, work_ms: float) -> dict[str, float]:
+async def jitter(seconds: float, work_ms: float, rate_hz: float = RATE_HZ) -> dict[str, float]:
     veh = VehicleThread()
     veh.start()
     veh.ready.wait(5.0)
@@ -98,7 +100,7 @@ async def jitter(seconds: float, work_ms: float) -> dict[str, float]:
 
         async def setpoint_task() -> None:
             loop = asyncio.get_running_loop()
-            period = 1.0 / RATE_HZ
+            period = 1.0 / rate_hz
             nxt = loop.time()
             end = nxt + seconds
             while nxt < end:
@@ -115,7 +117,7 @@ async def jitter(seconds: float, work_ms: float) -> dict[str, float]:
         decoded = link.decode_stats["frames"]
     veh.stop.set()
     veh.join(2.0)
-    period_ms = 1000.0 / RATE_HZ
+    period_ms = 1000.0 / rate_hz
 
     def errs(ts: list[int]) -> list[float]:
         return [abs((b - a) / 1e6 - period_ms) for a, b in itertools.pairwise(ts)]
@@ -182,6 +184,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--work-ms", type=float, default=50.0)
+    ap.add_argument("--rate-hz", type=float, default=RATE_HZ, help="setpoint rate (default guidance.rate_hz)")
     ap.add_argument("--messages", type=int, default=20000)
     ap.add_argument("--switch-interval-ms", type=float, default=None,
                     help="sys.setswitchinterval for this run (Python default 5 ms): how long a worker thread "
@@ -190,8 +193,8 @@ def main() -> None:
     if args.switch_interval_ms is not None:
         sys.setswitchinterval(args.switch_interval_ms / 1000.0)
     print(f"GIL switch interval {sys.getswitchinterval() * 1000:g} ms")
-    j = asyncio.run(jitter(args.seconds, args.work_ms))
-    print(f"setpoint jitter at {RATE_HZ:g} Hz over {j['setpoints']} sends, {j['frames']} frames of "
+    j = asyncio.run(jitter(args.seconds, args.work_ms, args.rate_hz))
+    print(f"setpoint jitter at {args.rate_hz:g} Hz over {j['setpoints']} sends, {j['frames']} frames of "
           f"~{args.work_ms:g} ms work in a worker thread, "
           f"{j['telemetry_frames_decoded']} telemetry frames decoded:")
     print(f"  send interval error    p50 {j['send_p50_ms']:.2f} ms  p99 {j['send_p99_ms']:.2f} ms  "
