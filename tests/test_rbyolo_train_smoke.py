@@ -56,6 +56,8 @@ def test_training_fusion_and_export_run_end_to_end_on_a_tiny_generated_set(tmp_p
                 "1",
                 "--log-every",
                 "2",
+                "--cut-frac",
+                "0.5",
             ]
         )
         == 0
@@ -73,3 +75,23 @@ def test_training_fusion_and_export_run_end_to_end_on_a_tiny_generated_set(tmp_p
     img = cv2.imread(str(next((data / "images").glob("*.png"))))
     found = det.detect_image(img, score_threshold=0.0)
     assert 1 <= len(found) <= 5
+
+
+def test_sleeve_crops_hold_the_sleeve_whole_unless_asked_to_cut_it() -> None:
+    import numpy as np
+
+    img = np.full((384, 640, 3), 90, np.uint8)
+    sleeve = np.array([[320.0, 192.0, 80.0, 8.0, 0.4]], np.float32)
+    whole, cut = [], []
+    for frac, out in ((0.0, whole), (1.0, cut)):
+        rng = np.random.default_rng(7)
+        for _ in range(40):
+            _, ts = train_detector.sample_batch(rng, [img], [sleeve], 4, 128, pos_frac=1.0, cut_frac=frac)
+            out += [t.numpy() for t in ts]
+    # whole: always exactly one label of the sleeve's full length
+    assert all(len(t) == 1 and abs(float(t[0, 2]) - 80.0) < 1e-3 for t in whole)
+    # cut: some crops keep the sleeve whole, some a shorter visible part, some (< 25 % inside) no label
+    lengths = [float(t[0, 2]) for t in cut if len(t)]
+    assert any(length < 70.0 for length in lengths) and any(abs(length - 80.0) < 1e-3 for length in lengths)
+    assert any(len(t) == 0 for t in cut)
+    assert all(length <= 80.0 + 1e-3 for length in lengths)
