@@ -66,7 +66,8 @@ def _run(args: argparse.Namespace) -> int:
         print(f"  {k}: {v['n_truth']} sleeves, recall {v['recall']:.3f}, mAP@0.5 {v['map50']:.3f}")
     pos: dict[str, Any] = d.get("recall_by_position") or {}  # type: ignore[assignment]
     for k, v in pos.items():
-        print(f"  {k} (box within 2 px of the image edge: border): {v['n_truth']} sleeves, recall {v['recall']:.3f}")
+        print(f"  {k} (border: the box reaches within 2 px of the image edge): {v['n_truth']} sleeves, "
+              f"recall {v['recall']:.3f}")
     if args.json:
         Path(args.json).write_text(json.dumps(d, indent=1))
         print(f"wrote {args.json}", file=sys.stdout)
