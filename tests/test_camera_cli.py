@@ -271,9 +271,13 @@ def test_ctrl_c_ends_an_open_ended_recording_with_a_complete_file(tmp_path: Path
     import time
 
     out = tmp_path / "live.mcap"
+    # A shell runs background jobs with SIGINT ignored, and an ignored signal stays ignored across exec, so
+    # under `.ci/run &` the child would never see the Ctrl-C: give it the default disposition, as a
+    # terminal would.
     proc = subprocess.Popen([sys.executable, "-m", "companion", "record", str(out), "--config",
                              str(small_config(tmp_path)), "--source", "synthetic"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 20.0
         partial = tmp_path / "live.mcap.partial"
