@@ -8,7 +8,6 @@ integrated over 101 recall points. Precision and recall are reported at the oper
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
@@ -242,15 +241,9 @@ def synthetic_held_out(n: int = HELD_OUT_N, seed: int = HELD_OUT_SEED) -> list[E
 
 def touches_border(box: OrientedBox, width_px: int, height_px: int, margin_px: float = 2.0) -> bool:
     """Whether a box reaches within ``margin_px`` of the image edge (a sleeve cut by the frame)."""
-    c, s = math.cos(box.angle_rad), math.sin(box.angle_rad)
-    hx = abs(c) * box.length_px / 2 + abs(s) * box.width_px / 2
-    hy = abs(s) * box.length_px / 2 + abs(c) * box.width_px / 2
-    return (
-        box.cx_px - hx < margin_px
-        or box.cy_px - hy < margin_px
-        or box.cx_px + hx > width_px - margin_px
-        or box.cy_px + hy > height_px - margin_px
-    )
+    corners = box.corners_px()
+    lo, hi = corners.min(0), corners.max(0)
+    return bool(lo[0] < margin_px or lo[1] < margin_px or hi[0] > width_px - margin_px or hi[1] > height_px - margin_px)
 
 
 def evaluate_detector(
