@@ -170,3 +170,45 @@ def test_an_ultralytics_style_dota_export_with_15_classes_works_unchanged(tmp_pa
     assert (b.cx_px, b.cy_px) == pytest.approx((320 * s, (320 - 139) * s), abs=1e-3)
     assert (b.length_px, b.width_px, b.angle_rad) == pytest.approx((100 * s, 10 * s, -0.3), abs=1e-4)
     assert Detector(str(p), DetectorConfig(num_classes=15, class_id=3)).detect(_frame()) == []
+
+
+@pytest.mark.parametrize(("spin", "expected"), [(False, "0"), (True, "1")])
+def test_the_spinning_setting_reaches_the_onnxruntime_session(tmp_path: Path, spin: bool, expected: str) -> None:
+    p = _const_model(tmp_path / "m.onnx", [1, 3, 384, 640], _one_box_output())
+    det = Detector(str(p), DetectorConfig(threads=2, spin_wait=spin))
+    opts = det.session.get_session_options()
+    assert opts.get_session_config_entry("session.intra_op.allow_spinning") == expected
+    assert len(det.detect(_frame())) == 1  # same results either way
+
+
+def test_bench_times_each_model_with_each_spinning_setting(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
+    from companion.cli import main
+
+    p = _const_model(tmp_path / "m.onnx", [1, 3, 384, 640], _one_box_output())
+    js = tmp_path / "bench.json"
+    args = ["bench", "detector", "--model", str(p), "--runs", "3", "--warmup", "1", "--threads", "2"]
+    assert main([*args, "--spin-wait", "both", "--json", str(js)]) == 0
+    rows = json.loads(js.read_text())
+    assert [r["spin_wait"] for r in rows] == [False, True]
+    assert all(r["runs"] == 3 and r["median_ms"] > 0 for r in rows)
+    assert "spinning off" in capsys.readouterr().out
+
+
+def test_bench_names_a_missing_model(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from companion.cli import main
+
+    assert main(["bench", "detector", "--model", str(tmp_path / "nope.onnx"), "--runs", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nope.onnx" in err[0] and "not found" in err[0]
+
+
+def test_bench_models_wants_one_spinning_value_per_model(tmp_path: Path) -> None:
+    from companion.infer.bench import bench_models
+
+    p = _const_model(tmp_path / "m.onnx", [1, 3, 384, 640], _one_box_output())
+    with pytest.raises(ValueError, match="2 values for 1 models"):
+        bench_models([p], runs=1, warmup=0, spin_wait=[False, True])

@@ -28,6 +28,13 @@ def register(sub: Any) -> None:
     d.add_argument("--warmup", type=int, default=10)
     d.add_argument("--threads", type=int, default=2)
     d.add_argument(
+        "--spin-wait",
+        choices=("off", "on", "both"),
+        default="off",
+        help="onnxruntime intra-op spinning (detector.spin_wait; default off as configured); both: each "
+        "model timed with each setting in the same run",
+    )
+    d.add_argument(
         "--full",
         action="store_true",
         help="time detect() (letterbox + network + decode + NMS) instead of the network alone",
@@ -37,16 +44,28 @@ def register(sub: Any) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from companion.errors import CompanionError
     from companion.infer.bench import bench_models
     from companion.infer.detector import shipped_model_path
 
     models = [Path(m) for m in args.model] or [shipped_model_path()]
-    res = bench_models(models, runs=args.runs, warmup=args.warmup, threads=args.threads, full=args.full)
+    for m in models:
+        if not m.is_file():
+            raise CompanionError(f"{m}: model not found")
+    spins = {"off": [False], "on": [True], "both": [False, True]}[args.spin_wait]
+    res = bench_models(
+        [m for _ in spins for m in models],
+        runs=args.runs,
+        warmup=args.warmup,
+        threads=args.threads,
+        full=args.full,
+        spin_wait=[s for s in spins for _ in models],
+    )
     for r in res:
         print(
             f"{r['model']}: median {r['median_ms']:.2f} ms  p90 {r['p90_ms']:.2f} ms  "
-            f"({r['runs']} runs, {r['threads']} threads, input {r['input_w']}x{r['input_h']}, "
-            f"{r['size_mb']:.2f} MB)"
+            f"({r['runs']} runs, {r['threads']} threads, spinning {'on' if r['spin_wait'] else 'off'}, "
+            f"input {r['input_w']}x{r['input_h']}, {r['size_mb']:.2f} MB)"
         )
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))

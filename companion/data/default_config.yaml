@@ -20,7 +20,7 @@ camera:
   info_topic: /camera/camera/color/camera_info
   max_depth_m: 10.0
 detector: {model: null, score_threshold: 0.35, nms_iou: 0.5, num_classes: 1, class_id: 0,
-  threads: 1, max_detections: 20}
+  threads: 1, spin_wait: false, max_detections: 20}
 localization:
   roi_margin_px: 6.0
   roi_margin_frac: 0.15

@@ -24,12 +24,17 @@ def bench_models(
     full: bool = False,
     frame_wh: tuple[int, int] = (848, 480),
     seed: int = 0,
+    spin_wait: bool | Sequence[bool] = False,
 ) -> list[dict[str, Any]]:
-    cfg = DetectorConfig(threads=threads, score_threshold=0.35)
+    """Median latency of each model; ``spin_wait`` (one value, or one per model) is the onnxruntime
+    intra-op spinning setting (``detector.spin_wait``), so both settings can be timed in one run."""
+    spins = [bool(spin_wait)] * len(models) if isinstance(spin_wait, bool) else [bool(v) for v in spin_wait]
+    if len(spins) != len(models):
+        raise ValueError(f"spin_wait: {len(spins)} values for {len(models)} models")
     dets = []
-    for m in models:
+    for m, spin in zip(models, spins, strict=True):
         nc = _num_classes(m)
-        dets.append(Detector(m, DetectorConfig(threads=threads, num_classes=nc)))
+        dets.append(Detector(m, DetectorConfig(threads=threads, num_classes=nc, spin_wait=spin)))
     rng = np.random.default_rng(seed)
     img = rng.integers(0, 255, (frame_wh[1], frame_wh[0], 3), dtype=np.uint8)
     inputs = [preprocess(img, d.input_size[0], d.input_size[1])[0] for d in dets]
@@ -44,9 +49,8 @@ def bench_models(
             dt = time.perf_counter() - t0
             if r >= warmup:
                 times[i].append(dt)
-    del cfg
     out = []
-    for m, d, ts in zip(models, dets, times, strict=True):
+    for m, d, ts, spin in zip(models, dets, times, spins, strict=True):
         a = np.asarray(ts) * 1e3
         out.append(
             {
@@ -56,6 +60,7 @@ def bench_models(
                 "mean_ms": float(a.mean()),
                 "runs": len(a),
                 "threads": threads,
+                "spin_wait": spin,
                 "input_w": d.input_size[0],
                 "input_h": d.input_size[1],
                 "size_mb": Path(m).stat().st_size / 1e6,
