@@ -15,8 +15,10 @@ from companion.evaluation.detector_eval import (
     average_precision,
     average_precision_coco,
     evaluate,
+    load_labelled_dir,
     match_image,
     touches_border,
+    unlabelled_from_meta,
 )
 
 T1 = OrientedBox(100.0, 100.0, 60.0, 8.0, 0.3)
@@ -84,6 +86,37 @@ def test_touches_border() -> None:
     assert touches_border(OrientedBox(424.0, 30.0, 80.0, 6.0, math.pi / 2), 848, 480)  # vertical, top
 
 
+def test_a_detection_of_an_unlabelled_sleeve_is_ignored_not_counted_false() -> None:
+    stub = OrientedBox(840.0, 6.0, 22.0, 11.0, 0.0)  # a sleeve mostly out of frame, below the labelling rule
+    dets = [[_det(T1, 0.8), _det(stub, 0.9)]]  # the stub ranks first: it costs AP unless ignored
+    plain = evaluate(dets, [[T1]], score_threshold=0.35)
+    ig = evaluate(dets, [[T1]], score_threshold=0.35, ignore=[[stub]])
+    assert (plain.tp, plain.fp) == (1, 1) and plain.precision == 0.5
+    assert (ig.tp, ig.fp) == (1, 0) and ig.precision == 1.0
+    assert ig.map50 > plain.map50
+
+
+def test_an_ignored_box_never_takes_a_true_positive_or_a_far_false_positive() -> None:
+    far = OrientedBox(500.0, 300.0, 30.0, 6.0, 0.0)
+    dets = [[_det(T1, 0.9), _det(far, 0.8)]]
+    ig = evaluate(dets, [[T1]], score_threshold=0.35, ignore=[[T1, OrientedBox(700.0, 50.0, 30.0, 6.0, 0.0)]])
+    assert (ig.tp, ig.fp, ig.fn) == (1, 1, 0)
+    with pytest.raises(ValueError, match="1 ignore lists for 2 images"):
+        evaluate([[], []], [[], []], 0.35, ignore=[[]])
+
+
+def test_unlabelled_sleeves_come_from_the_meta_of_a_frame() -> None:
+    meta = {
+        "sleeves": [
+            {"labelled": True, "box": [1.0, 2.0, 30.0, 5.0, 0.1]},
+            {"labelled": False, "box": [836.0, 5.5, 23.0, 12.0, 0.0]},
+            {"labelled": False, "box": None},
+        ]
+    }
+    assert unlabelled_from_meta(meta) == (OrientedBox(836.0, 5.5, 23.0, 12.0, 0.0),)
+    assert unlabelled_from_meta({}) == ()
+
+
 @pytest.fixture(scope="module")
 def small_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("eval") / "set"
@@ -124,3 +157,26 @@ def test_the_command_names_a_malformed_label_file(small_set: Path, tmp_path: Pat
     assert main(["eval", "detector", "--data", str(bad)]) != 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"{first.stem}.txt" in err[0]
+
+
+def test_a_generated_set_carries_its_unlabelled_sleeves_to_the_evaluation(small_set: Path) -> None:
+    samples = load_labelled_dir(str(small_set))
+    for smp in samples:
+        meta = json.loads((small_set / "meta" / f"{smp.name}.json").read_text())
+        n_unl = sum(1 for sl in meta["sleeves"] if not sl["labelled"] and sl["box"] is not None)
+        assert len(smp.unlabelled) == n_unl
+        assert len(smp.truths) == sum(1 for sl in meta["sleeves"] if sl["labelled"])
+
+
+def test_the_command_names_a_malformed_meta_file(small_set: Path, tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "badmeta"
+    for sub in ("images", "labels", "meta"):
+        (bad / sub).mkdir(parents=True)
+    first = sorted((small_set / "images").glob("*.png"))[0]
+    (bad / "images" / first.name).write_bytes(first.read_bytes())
+    (bad / "labels" / f"{first.stem}.txt").write_text("")
+    (bad / "meta" / f"{first.stem}.json").write_text("{not json")
+    assert main(["eval", "detector", "--data", str(bad)]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{first.stem}.json" in err[0]

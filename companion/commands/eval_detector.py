@@ -68,6 +68,11 @@ def _run(args: argparse.Namespace) -> int:
     for k, v in pos.items():
         print(f"  {k} (border: the box reaches within 2 px of the image edge): {v['n_truth']} sleeves, "
               f"recall {v['recall']:.3f}")
+    ig: dict[str, Any] = d.get("ignoring_unlabelled") or {}  # type: ignore[assignment]
+    if ig:
+        print(f"  ignoring the {ig['n_unlabelled']} unlabelled sleeves in view (below the labelling rule): precision "
+              f"{ig['precision']:.4f} recall {ig['recall']:.4f} mAP@0.5 {ig['map50']:.4f} ({ig['fp']} false "
+              f"positives left)")
     if args.json:
         Path(args.json).write_text(json.dumps(d, indent=1))
         print(f"wrote {args.json}", file=sys.stdout)

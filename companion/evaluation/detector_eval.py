@@ -4,6 +4,12 @@ AP is computed like ultralytics / COCO: detections of all images sorted by score
 score first) to the unmatched ground-truth box of highest IoU >= the threshold, the precision envelope
 integrated over 101 recall points. Precision and recall are reported at the operating score threshold
 (the detector's configured ``score_threshold``): detections below it do not count.
+
+Beside the plain figures, ``evaluate_detector`` reports them with *unlabelled* sleeves ignored (the convention
+of COCO's ignore regions and DOTA's "difficult" objects): a sleeve in view but below the data set's
+labelling rule (the synthetic sets label a sleeve only with >= 20 % of it in frame, see ``companion.dataset``)
+is neither a target nor background, so a detection matching it (IoU >= the threshold) that matches no label
+is dropped instead of counted as a false positive. The plain figures stay the headline.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ __all__ = [
     "match_image",
     "synthetic_held_out",
     "touches_border",
+    "unlabelled_from_meta",
 ]
 
 F64 = npt.NDArray[np.float64]
@@ -100,6 +107,24 @@ def match_image(
     return ImageResult(tuple(float(b.score) for b in d), tuple(tp), tuple(matched), tuple(ious), len(truths))
 
 
+def _drop_ignored(
+    r: ImageResult, dets: Sequence[OrientedBox], ignore: Sequence[OrientedBox], iou_threshold: float
+) -> ImageResult:
+    """``r`` without its false positives that overlap an ignored box by ``iou_threshold`` or more."""
+    if not ignore or not dets:
+        return r
+    d = sorted(dets, key=lambda b: -b.score)  # the order ``match_image`` reports in
+    iou = rotated_iou_matrix(_arr(d), _arr(ignore))
+    keep = [i for i in range(len(d)) if r.tp[i] or float(iou[i].max()) < iou_threshold]
+    return ImageResult(
+        tuple(r.scores[i] for i in keep),
+        tuple(r.tp[i] for i in keep),
+        tuple(r.matched_truth[i] for i in keep),
+        tuple(r.ious[i] for i in keep),
+        r.n_truth,
+    )
+
+
 def _pr_curve(scores: npt.ArrayLike, tp: npt.ArrayLike, n_truth: int) -> tuple[F64, F64]:
     s = np.asarray(scores, dtype=np.float64)
     t = np.asarray(tp, dtype=bool)[np.argsort(-s, kind="stable")]
@@ -145,11 +170,19 @@ def evaluate(
     truths: Sequence[Sequence[OrientedBox]],
     score_threshold: float,
     iou_threshold: float = 0.5,
+    ignore: Sequence[Sequence[OrientedBox]] | None = None,
 ) -> DetectionEval:
-    """``detections[i]`` / ``truths[i]``: the boxes of image i (detections with a low score cut-off)."""
+    """``detections[i]`` / ``truths[i]``: the boxes of image i (detections with a low score cut-off).
+    ``ignore[i]``: boxes of image i whose unmatched detections are dropped rather than counted as false."""
     if len(detections) != len(truths):
         raise ValueError(f"{len(detections)} detection lists for {len(truths)} images")
+    if ignore is not None and len(ignore) != len(truths):
+        raise ValueError(f"{len(ignore)} ignore lists for {len(truths)} images")
     results = [match_image(d, t, iou_threshold) for d, t in zip(detections, truths, strict=True)]
+    if ignore is not None:
+        results = [
+            _drop_ignored(r, d, ig, iou_threshold) for r, d, ig in zip(results, detections, ignore, strict=True)
+        ]
     scores = np.array([s for r in results for s in r.scores], dtype=np.float64)
     tp = np.array([x for r in results for x in r.tp], dtype=bool)
     ious = np.array([x for r in results for x in r.ious], dtype=np.float64)
@@ -192,6 +225,19 @@ class EvalSample:
     color_bgr: npt.NDArray[np.uint8]
     truths: tuple[OrientedBox, ...]
     distance_m: float | None = None
+    unlabelled: tuple[OrientedBox, ...] = ()  # sleeves in view but below the labelling rule
+
+
+def unlabelled_from_meta(meta: dict[str, object]) -> tuple[OrientedBox, ...]:
+    """The sleeves a synthetic frame's meta lists as in view but not labelled (``labelled: false``)."""
+    out = []
+    sleeves = meta.get("sleeves")
+    for sl in sleeves if isinstance(sleeves, list) else []:
+        box = sl.get("box") if isinstance(sl, dict) else None
+        if isinstance(sl, dict) and not sl.get("labelled", True) and isinstance(box, list) and len(box) == 5:
+            cx, cy, length, width, angle = (float(v) for v in box)
+            out.append(OrientedBox(cx, cy, length, width, angle))
+    return tuple(out)
 
 
 def load_labelled_dir(root: str, limit: int | None = None) -> list[EvalSample]:
@@ -223,10 +269,16 @@ def load_labelled_dir(root: str, limit: int | None = None) -> list[EvalSample]:
         except ValueError as err:
             raise CompanionError(f"{labdir / (p.stem + '.txt')}: {err}") from err
         dist = None
+        unl: tuple[OrientedBox, ...] = ()
         mp = r / "meta" / f"{p.stem}.json"
         if mp.exists():
-            dist = float(json.loads(mp.read_text()).get("distance_m", float("nan")))
-        out.append(EvalSample(p.stem, np.asarray(im, dtype=np.uint8), tuple(b for _, b in labs), dist))
+            try:
+                meta = json.loads(mp.read_text())
+                dist = float(meta.get("distance_m", float("nan")))
+                unl = unlabelled_from_meta(meta)
+            except (ValueError, TypeError, AttributeError) as err:
+                raise CompanionError(f"{mp}: not a frame meta file ({err})") from err
+        out.append(EvalSample(p.stem, np.asarray(im, dtype=np.uint8), tuple(b for _, b in labs), dist, unl))
     return out
 
 
@@ -234,7 +286,13 @@ def synthetic_held_out(n: int = HELD_OUT_N, seed: int = HELD_OUT_SEED) -> list[E
     from companion.dataset import iter_frames
 
     return [
-        EvalSample(f.name, np.array(f.result.frame.color_bgr), f.boxes, float(f.meta["distance_m"]))  # type: ignore[arg-type]
+        EvalSample(
+            f.name,
+            np.array(f.result.frame.color_bgr),
+            f.boxes,
+            float(f.meta["distance_m"]),  # type: ignore[arg-type]
+            unlabelled_from_meta(f.meta),
+        )
         for f in iter_frames(seed, n)
     ]
 
@@ -262,6 +320,17 @@ def evaluate_detector(
     thr = float(detector.cfg.score_threshold)  # type: ignore[attr-defined]
     ev = evaluate(dets, truths, thr, iou_threshold)
     extra: dict[str, object] = {"median_detect_ms": float(np.median(lat) * 1e3) if lat else 0.0}
+    n_unl = sum(len(s.unlabelled) for s in samples)
+    if n_unl:
+        ig = evaluate(dets, truths, thr, iou_threshold, ignore=[s.unlabelled for s in samples])
+        extra["ignoring_unlabelled"] = {
+            "n_unlabelled": n_unl,
+            "map50": ig.map50,
+            "map50_coco": ig.map50_coco,
+            "precision": ig.precision,
+            "recall": ig.recall,
+            "fp": ig.fp,
+        }
     bins = [(1.0, 3.0), (3.0, 5.0), (5.0, 6.5), (6.5, 8.01)]
     by: dict[str, object] = {}
     for lo, hi in bins:
