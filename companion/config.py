@@ -75,8 +75,8 @@ class DetectorConfig:
     num_classes: int = _f(1, 1, 1000)
     class_id: int = _f(0, 0, 999, doc="the class that is the splicing sleeve")
     threads: int = _f(1, 1, 64, doc="onnxruntime intra-op threads (1 leaves a core to the camera and the loop)")
-    spin_wait: bool = _f(False, doc="let onnxruntime's worker threads spin between operators (off: on a 2-core "
-                         "board spinning workers take the cores the camera, the loop and each other need)")
+    spin_wait: bool = _f(False, doc="let onnxruntime's pool threads spin between operators (threads > 1 only): "
+                         "the network runs ~20 % faster, but spinning threads hold cores the camera and the loop need")
     max_detections: int = _f(20, 1, 1000)
 
 

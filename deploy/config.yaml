@@ -9,7 +9,7 @@ camera:
   t_body_cam_m: [0.10, 0.0, 0.08]
 detector:
   threads: 1                 # onnxruntime intra-op threads (1 leaves a core to the camera and the loop)
-  spin_wait: false           # onnxruntime pool threads sleep between operators (spinning starves 2 cores)
+  spin_wait: false           # with threads > 1: pool threads sleep between operators instead of spinning
   score_threshold: 0.35
 guidance:
   rate_hz: 50

@@ -25,12 +25,21 @@ def bench_models(
     frame_wh: tuple[int, int] = (848, 480),
     seed: int = 0,
     spin_wait: bool | Sequence[bool] = False,
+    block: int = 10,
+    block_warmup: int = 2,
 ) -> list[dict[str, Any]]:
     """Median latency of each model; ``spin_wait`` (one value, or one per model) is the onnxruntime
-    intra-op spinning setting (``detector.spin_wait``), so both settings can be timed in one run."""
+    intra-op spinning setting (``detector.spin_wait``), so both settings can be timed in one run.
+
+    Models take turns in blocks of ``block`` runs (the first ``block_warmup`` of each block not counted),
+    round-robin until each has ``runs``, so a drifting machine load falls on all of them alike. Blocks, and
+    separate phases per spinning setting, because a session that spins keeps its pool threads busy for a
+    while after its own run: interleaved run by run, it would slow whichever model runs next."""
     spins = [bool(spin_wait)] * len(models) if isinstance(spin_wait, bool) else [bool(v) for v in spin_wait]
     if len(spins) != len(models):
         raise ValueError(f"spin_wait: {len(spins)} values for {len(models)} models")
+    if block < 1 or not 0 <= block_warmup < block:
+        raise ValueError(f"block {block}, block_warmup {block_warmup}: need block >= 1 > block_warmup >= 0")
     dets = []
     for m, spin in zip(models, spins, strict=True):
         nc = _num_classes(m)
@@ -39,16 +48,26 @@ def bench_models(
     img = rng.integers(0, 255, (frame_wh[1], frame_wh[0], 3), dtype=np.uint8)
     inputs = [preprocess(img, d.input_size[0], d.input_size[1])[0] for d in dets]
     times: list[list[float]] = [[] for _ in dets]
-    for r in range(warmup + runs):
-        for i, d in enumerate(dets):
-            t0 = time.perf_counter()
-            if full:
-                d.detect_image(img)
-            else:
-                d.raw(inputs[i])
-            dt = time.perf_counter() - t0
-            if r >= warmup:
-                times[i].append(dt)
+
+    def once(i: int) -> float:
+        t0 = time.perf_counter()
+        if full:
+            dets[i].detect_image(img)
+        else:
+            dets[i].raw(inputs[i])
+        return time.perf_counter() - t0
+
+    for phase in sorted(set(spins)):
+        idx = [i for i, s in enumerate(spins) if s == phase]
+        for i in idx:
+            for _ in range(warmup):
+                once(i)
+        while any(len(times[i]) < runs for i in idx):
+            for i in idx:
+                for k in range(block):
+                    dt = once(i)
+                    if k >= block_warmup and len(times[i]) < runs:
+                        times[i].append(dt)
     out = []
     for m, d, ts, spin in zip(models, dets, times, spins, strict=True):
         a = np.asarray(ts) * 1e3

@@ -100,8 +100,8 @@ class Detector:
         so = ort.SessionOptions()
         so.intra_op_num_threads = int(self.cfg.threads)
         so.inter_op_num_threads = 1
-        # onnxruntime's pool threads spin-wait between operators by default; with as many threads as cores
-        # that spinning takes the core the caller and the pool need (measured: bench/bench_detector.py)
+        # onnxruntime's pool threads spin-wait between operators by default: faster for the network alone
+        # (bench/bench_detector.py), but on a 2-core board they hold cores the camera and the loop need
         so.add_session_config_entry("session.intra_op.allow_spinning", "1" if self.cfg.spin_wait else "0")
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.log_severity_level = 3
