@@ -30,7 +30,7 @@ import torch  # noqa: E402
 from export_onnx import export_model, load_checkpoint  # noqa: E402
 from rbyolo import ModelSpec, OBBModel, count_parameters  # noqa: E402
 
-from companion.infer.bench import bench_models  # noqa: E402
+from companion.infer.bench import SPIN_CHOICES, bench_models, spin_settings  # noqa: E402
 from companion.infer.detector import shipped_model_path  # noqa: E402
 
 
@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=200)
     ap.add_argument("--warmup", type=int, default=20)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--spin-wait", choices=("off", "on", "both"), default="both",
+    ap.add_argument("--spin-wait", choices=SPIN_CHOICES, default="both",
                     help="onnxruntime intra-op spinning: off (detector.spin_wait default), on, or both")
     ap.add_argument("--onnx", action="append", default=[], metavar="NAME=PATH",
                     help="another YOLOv8-OBB-layout ONNX graph to time beside (repeatable)")
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"--onnx {spec}: expected NAME=PATH of an existing ONNX file", file=sys.stderr)
             return 2
         rows.append((name, Path(path), _onnx_params(Path(path))))
-    spins = {"off": [False], "on": [True], "both": [False, True]}[args.spin_wait]
+    spins = spin_settings(args.spin_wait)
     res = bench_models(
         [p for _ in spins for _, p, _ in rows],
         runs=args.runs,

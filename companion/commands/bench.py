@@ -45,14 +45,14 @@ def register(sub: Any) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from companion.errors import CompanionError
-    from companion.infer.bench import bench_models
+    from companion.infer.bench import bench_models, spin_settings
     from companion.infer.detector import shipped_model_path
 
     models = [Path(m) for m in args.model] or [shipped_model_path()]
     for m in models:
         if not m.is_file():
             raise CompanionError(f"{m}: model not found")
-    spins = {"off": [False], "on": [True], "both": [False, True]}[args.spin_wait]
+    spins = spin_settings(args.spin_wait)
     res = bench_models(
         [m for _ in spins for m in models],
         runs=args.runs,

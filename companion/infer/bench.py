@@ -13,7 +13,14 @@ from companion.config import DetectorConfig
 from companion.infer.decode import preprocess
 from companion.infer.detector import Detector
 
-__all__ = ["bench_models"]
+__all__ = ["SPIN_CHOICES", "bench_models", "spin_settings"]
+
+SPIN_CHOICES = ("off", "on", "both")
+
+
+def spin_settings(choice: str) -> list[bool]:
+    """The ``detector.spin_wait`` values a ``--spin-wait off|on|both`` option stands for."""
+    return {"off": [False], "on": [True], "both": [False, True]}[choice]
 
 
 def bench_models(
