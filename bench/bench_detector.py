@@ -4,8 +4,9 @@ Times, interleaved round-robin in one process with the same thread count: the sh
 unfused export (same weights, RepConv branches and BN kept), the n-scale YOLOv8n-OBB C2f graph (width 0.25,
 depth 0.33; random weights, latency only), when given the C2f ablation model and other ONNX graphs (say an
 ultralytics ``yolov8n-obb`` export), each with onnxruntime's intra-op spinning off (``detector.spin_wait:
-false``, the configured default) and on (onnxruntime's default), all in one interleaved run. Also reports
-parameters and file sizes.
+false``, the configured default) and on (onnxruntime's default), in one run: models take turns in blocks,
+each spinning setting in its own phase (``companion.infer.bench.bench_models``). Also reports parameters
+and file sizes.
 
     python bench/bench_detector.py --ckpt /work/det/runs/rep/best.pt \\
         [--c2f-ckpt /work/det/runs/c2f/best.pt] [--onnx ultralytics=yolov8n-obb.onnx] \\

@@ -29,7 +29,7 @@ def register(sub: Any) -> None:
     d.add_argument("--threads", type=int, default=2)
     d.add_argument(
         "--spin-wait",
-        choices=("off", "on", "both"),
+        choices=("off", "on", "both"),  # companion.infer.bench.SPIN_CHOICES (not imported at start-up)
         default="off",
         help="onnxruntime intra-op spinning (detector.spin_wait; default off as configured); both: each "
         "model timed with each setting in the same run",

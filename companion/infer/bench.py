@@ -46,7 +46,7 @@ def bench_models(
     if len(spins) != len(models):
         raise ValueError(f"spin_wait: {len(spins)} values for {len(models)} models")
     if block < 1 or not 0 <= block_warmup < block:
-        raise ValueError(f"block {block}, block_warmup {block_warmup}: need block >= 1 > block_warmup >= 0")
+        raise ValueError(f"block {block}, block_warmup {block_warmup}: need block > block_warmup >= 0")
     dets = []
     for m, spin in zip(models, spins, strict=True):
         nc = _num_classes(m)
