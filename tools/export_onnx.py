@@ -56,7 +56,7 @@ def export_model(
         torch.onnx.export(
             model,
             (x,),
-            buf,
+            buf,  # type: ignore[arg-type]  # a file-like object works; the stub names paths only
             input_names=["images"],
             output_names=["output0"],
             opset_version=17,

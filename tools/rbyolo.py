@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
@@ -87,9 +87,9 @@ class CBS(nn.Module):
         conv = nn.Conv2d(
             self.conv.in_channels,
             self.conv.out_channels,
-            self.conv.kernel_size,
-            self.conv.stride,
-            self.conv.padding,
+            cast(tuple[int, int], self.conv.kernel_size),
+            cast(tuple[int, int], self.conv.stride),
+            cast(tuple[int, int], self.conv.padding),
             groups=self.conv.groups,
             bias=True,
         )
@@ -196,7 +196,7 @@ class C2f(nn.Module):
         y = list(self.cv1(x).chunk(2, 1))
         for m in self.m:
             y.append(m(y[-1]))
-        return self.cv2(torch.cat(y, 1))  # type: ignore[no-any-return]
+        return self.cv2(torch.cat(y, 1))
 
 
 class SPPF(nn.Module):
@@ -211,7 +211,7 @@ class SPPF(nn.Module):
         x = self.cv1(x)
         y1 = self.m(x)
         y2 = self.m(y1)
-        return self.cv2(torch.cat((x, y1, y2, self.m(y2)), 1))  # type: ignore[no-any-return]
+        return self.cv2(torch.cat((x, y1, y2, self.m(y2)), 1))
 
 
 class DFL(nn.Module):
@@ -305,8 +305,10 @@ class OBBHead(nn.Module):
 
     def bias_init(self) -> None:
         for a, b, s in zip(self.cv2, self.cv3, self.strides, strict=True):
-            a[-1].bias.data[:] = 1.0
-            b[-1].bias.data[: self.nc] = math.log(5 / self.nc / (640 / s) ** 2)
+            box_out = cast(nn.Conv2d, cast(nn.Sequential, a)[-1])
+            cls_out = cast(nn.Conv2d, cast(nn.Sequential, b)[-1])
+            box_out.bias.data[:] = 1.0  # type: ignore[union-attr]
+            cls_out.bias.data[: self.nc] = math.log(5 / self.nc / (640 / s) ** 2)  # type: ignore[union-attr]
 
     def raw(self, feats: list[torch.Tensor]) -> dict[str, Any]:
         """Training outputs: DFL logits (B, N, 4*reg_max), class logits (B, N, nc), angle (B, N, 1)."""

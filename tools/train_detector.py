@@ -21,7 +21,7 @@ import sys
 import time
 from copy import deepcopy
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import cv2
 import numpy as np
@@ -53,7 +53,7 @@ def load_split(
         paths = paths[:limit]
     imgs, boxes, names, orig = [], [], [], []
     for p in paths:
-        im = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        im = cast("np.ndarray[Any, np.dtype[np.uint8]] | None", cv2.imread(str(p), cv2.IMREAD_COLOR))
         if im is None:
             raise SystemExit(f"{p}: cannot read image")
         h, w = im.shape[:2]
@@ -135,7 +135,8 @@ def sample_batch(
             cs = _corners(b)
             lo, hi = cs.min(0), cs.max(0)
             ext = hi - lo
-            x0s, y0s = [], []
+            x0s: list[float] = []
+            y0s: list[float] = []
             cut = rng.random() < cut_frac
             for k, lim in ((0, W), (1, H)):
                 if cut:
@@ -269,7 +270,8 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     print(f"model {spec} params {count_parameters(model)}", flush=True)
     ema = EMA(model)
     crit = OBBLoss(model)
-    decay, no_decay = [], []
+    decay: list[torch.nn.Parameter] = []
+    no_decay: list[torch.nn.Parameter] = []
     for name, p in model.named_parameters():
         (decay if p.ndim == 4 and "bn" not in name else no_decay).append(p)
     opt = torch.optim.AdamW(

@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import nn
@@ -133,7 +133,7 @@ def widen(model: OBBModel, width: float, head_ch: int) -> OBBModel:
         if isinstance(mod, CBS):
             return int(mod.conv.out_channels)
         if isinstance(mod, RepBlock):
-            return int(mod.m[0].c2)
+            return cast(RepConv, mod.m[0]).c2
         raise TypeError(type(mod))
 
     def oc(name: str) -> tuple[int, int]:
