@@ -117,6 +117,11 @@ class GuidanceConfig:
     brake_mps2: float = _f(0.5, 0.05, 10.0, doc="planner deceleration near a waypoint")
     brake_yaw_dps2: float = _f(90.0, 1.0, 1000.0, doc="planner yaw deceleration near a waypoint")
     identify_timeout_s: float = _f(20.0, 1.0, 600.0)
+    adjust_timeout_s: float = _f(120.0, 5.0, 3600.0, doc="abort when the mid waypoint or the docking height is "
+                                 "not reached this long after the state began")
+    max_target_jump_m: float = _f(0.3, 0.01, 10.0, doc="once flying to the sleeve, an estimate this far from it "
+                                  "is another target: hold, never follow")
+    max_target_jump_deg: float = _f(10.0, 0.1, 90.0, doc="the same for the sleeve's yaw")
     position_tolerance_m: float = _f(0.05, 0.005, 2.0)
     yaw_tolerance_deg: float = _f(2.0, 0.1, 45.0)
     hold_time_s: float = _f(2.0, 0.0, 60.0)

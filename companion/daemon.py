@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import time
 from collections.abc import Awaitable, Callable
@@ -43,6 +44,8 @@ __all__ = ["Daemon", "DaemonStats"]
 log = logging.getLogger("companion.daemon")
 
 AUTO_LOITER_SUB_MODE = 3
+# An observation is placed with the vehicle pose at the frame's time; a pose more than this older is none.
+MAX_POSE_AGE_S = 0.2
 
 
 @dataclass
@@ -77,8 +80,13 @@ class DaemonStats:
 class Daemon:
     def __init__(self, cfg: Config, *, source_factory: Callable[[], BaseSource], link: MavLink,
                  perception: Perception, clock: Callable[[], int] = time.monotonic_ns,
-                 notifier: Notifier | None = None, recorder: FlightRecorder | None = None) -> None:
+                 notifier: Notifier | None = None, recorder: FlightRecorder | None = None,
+                 stamp_on_arrival: bool = False) -> None:
+        """``stamp_on_arrival``: the source's timestamps are not on ``clock`` (a recording played as the
+        camera): each frame is re-stamped with its arrival time, so that staleness, the estimate's age and the
+        vehicle pose it is placed with are all judged on the daemon's clock."""
         self.cfg = cfg
+        self.stamp_on_arrival = stamp_on_arrival
         self.source_factory = source_factory
         self.link = link
         self.perception = perception
@@ -92,6 +100,7 @@ class Daemon:
         self._last_result: PerceptionResult | None = None
         self._pending: OperatorCommand = OperatorCommand.NONE
         self._offboard_denied = False
+        self._offboard_accepted = False
         self._last_tick_wall = 0.0
         self._last_camera_wall = 0.0
         # (frame t_ns, arrival) of the newest perception result that has not reached a setpoint yet
@@ -168,8 +177,11 @@ class Daemon:
                     raise CameraError("camera: the source ended") from None
                 self._last_camera_wall = time.monotonic()
                 self.stats.frames += 1
-                self._t_last_frame_ns = frame.t_ns
-                self._mailbox.put((frame, self.clock()))
+                arrival_ns = self.clock()
+                if self.stamp_on_arrival:
+                    frame = dataclasses.replace(frame, t_ns=arrival_ns)
+                self._t_last_frame_ns = arrival_ns  # "frames stale" means: none has arrived lately
+                self._mailbox.put((frame, arrival_ns))
                 self.stats.frames_dropped = self._mailbox.dropped
                 if not self.ready.is_set():
                     self.ready.set()
@@ -177,7 +189,8 @@ class Daemon:
     async def _perception_loop(self) -> None:
         while True:
             frame, arrival_ns = await self._mailbox.get()
-            vehicle = self.link.vehicle_state_at(frame.t_ns)
+            # never place an observation with a pose much older than the frame (a stalled position stream)
+            vehicle = self.link.vehicle_state_at(frame.t_ns, max_age_s=MAX_POSE_AGE_S)
             res = await asyncio.to_thread(self.perception.process, frame, vehicle)
             self._last_result = res
             self._awaiting_setpoint_for = (frame.t_ns, arrival_ns)
@@ -216,8 +229,9 @@ class Daemon:
         inputs = TickInputs(command=cmd, autopilot=self.link.autopilot_status(now),
                             vehicle=self.link.vehicle_state_latest(),
                             estimate=res.estimate if res is not None else None,
-                            t_last_frame_ns=self._t_last_frame_ns, offboard_denied=self._offboard_denied)
-        self._offboard_denied = False
+                            t_last_frame_ns=self._t_last_frame_ns, offboard_denied=self._offboard_denied,
+                            offboard_accepted=self._offboard_accepted)
+        self._offboard_denied = self._offboard_accepted = False
         before = self.guidance.state
         out = self.guidance.tick(inputs, now)
         self._last_tick_wall = time.monotonic()
@@ -277,9 +291,14 @@ class Daemon:
             log.info("approach ended: PX4 hold (AUTO_LOITER) %s", "accepted" if ok else "NOT acknowledged")
 
     async def _request_offboard(self) -> None:
-        ok = await self.link.request_offboard(timeout_s=1.0)
-        if not ok:
-            log.warning("PX4 refused or did not acknowledge OFFBOARD")
+        result = await self.link.request_mode_result(int(MainMode.OFFBOARD), 0, timeout_s=1.0)
+        if result == MavResult.ACCEPTED:
+            self._offboard_accepted = True
+        elif result is None:
+            # PX4 may have switched and its ACK been lost: its heartbeat decides (guidance's accept timeout)
+            log.warning("PX4 did not acknowledge OFFBOARD; waiting for its heartbeat to show the mode")
+        else:
+            log.warning("PX4 refused OFFBOARD")
             self._offboard_denied = True
 
     async def _telemetry(self) -> None:

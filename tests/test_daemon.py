@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import logging
+import time
 
 from companion.camera.synthetic import SyntheticSource
 from companion.config import Config
@@ -41,7 +42,8 @@ class GuidanceThatCrashes(Guidance):
 
 
 async def _bench(cfg: Config, detector_kind: str, guidance_cls: type[Guidance] = Guidance,
-                 arm_after_s: float = 1.0, run_for_s: float = 12.0) -> dict[str, object]:
+                 arm_after_s: float = 1.0, run_for_s: float = 12.0, camera_clock_behind_s: float = 0.0,
+                 stamp_on_arrival: bool = False) -> dict[str, object]:
     run = load_scenario("paper-table5").runs[0]
     vehicle = vehicle_for_run(run)
     ep = VehicleEndpoint(vehicle, ["udpin:127.0.0.1:0", "udpin:127.0.0.1:0"])
@@ -52,8 +54,13 @@ async def _bench(cfg: Config, detector_kind: str, guidance_cls: type[Guidance] =
     poses = PoseLog(vehicle.true_pose)
     detector = CrashingDetector() if detector_kind == "crash" else OracleDetector(
         scene, poses, __import__("numpy").asarray(cfg.camera.R_body_cam), (0.0, 0.0, 0.0))
-    daemon = Daemon(cfg, source_factory=lambda: SyntheticSource(renderer, poses, fps=10.0), link=link,
-                    perception=Perception(cfg, detector))
+    behind_ns = round(camera_clock_behind_s * 1e9)
+
+    def camera_clock() -> int:  # a camera on another clock (a recording's), behind ours
+        return time.monotonic_ns() - behind_ns
+
+    daemon = Daemon(cfg, source_factory=lambda: SyntheticSource(renderer, poses, fps=10.0, clock_ns=camera_clock),
+                    link=link, perception=Perception(cfg, detector), stamp_on_arrival=stamp_on_arrival)
     daemon.guidance = guidance_cls(cfg.guidance)
     stop = asyncio.Event()
     out: dict[str, object] = {"daemon": daemon, "endpoint": ep, "detector": detector}
@@ -101,3 +108,49 @@ def test_a_crash_in_the_guidance_tick_stops_streaming_and_asks_px4_to_hold():
     modes = [m.main_mode for m in ep.mode_log]
     assert int(MainMode.OFFBOARD) in modes
     assert modes[-1] == int(MainMode.AUTO)  # held by PX4, not left in OFFBOARD with frozen setpoints
+
+
+def test_frames_on_another_clock_are_stamped_on_arrival_and_the_approach_proceeds():
+    """A recording played as the camera (``companion run`` with camera.source mcap/bag) carries its own clock:
+    re-stamped on arrival, the estimate's age and the pose lookup are judged on the daemon's clock."""
+    cfg = Config()
+    out = asyncio.run(_bench(cfg, "oracle", run_for_s=8.0, camera_clock_behind_s=3600.0, stamp_on_arrival=True))
+    daemon: Daemon = out["daemon"]  # type: ignore[assignment]
+    states = [s for _, s, _ in daemon.stats.states]
+    assert daemon.stats.observations > 0
+    assert "POSITION_ADJUST" in states
+    res = daemon._last_result
+    assert res is not None and abs(time.monotonic_ns() - res.t_ns) < 5 * 10**9
+
+
+def test_frames_an_hour_behind_the_daemon_clock_give_no_observation_and_no_approach():
+    """The same camera without re-stamping: no pose that old, so nothing is observed and nothing flown
+    (the approach times out identifying); it never guesses from a pose of another time."""
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, guidance=dataclasses.replace(cfg.guidance, identify_timeout_s=3.0))
+    out = asyncio.run(_bench(cfg, "oracle", run_for_s=6.0, camera_clock_behind_s=3600.0))
+    daemon: Daemon = out["daemon"]  # type: ignore[assignment]
+    states = [s for _, s, _ in daemon.stats.states]
+    assert daemon.stats.frames_processed > 0 and daemon.stats.observations == 0
+    assert "POSITION_ADJUST" not in states
+
+
+def test_an_offboard_request_nobody_answers_is_not_taken_as_a_refusal():
+    """PX4 may have switched and its ACK been lost: only its heartbeat (or guidance's accept timeout) decides;
+    treating silence as a refusal would stop the stream with PX4 possibly in OFFBOARD."""
+    cfg = Config()
+
+    async def main() -> Daemon:
+        silent = VehicleEndpoint(vehicle_for_run(load_scenario("paper-table5").runs[0]), ["udpin:127.0.0.1:0"])
+        await silent.start()
+        port = silent.local_port(0)
+        await silent.close()  # nothing listens there any more
+        link = MavLink(dataclasses.replace(cfg.mavlink, url=f"udpout:127.0.0.1:{port}"))
+        daemon = Daemon(cfg, source_factory=lambda: None, link=link,  # type: ignore[arg-type, return-value]
+                        perception=Perception(cfg, CrashingDetector()))
+        async with link:
+            await daemon._request_offboard()
+        return daemon
+
+    daemon = asyncio.run(main())
+    assert not daemon._offboard_denied and not daemon._offboard_accepted

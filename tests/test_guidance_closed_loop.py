@@ -134,7 +134,7 @@ def test_the_table5_heading_turns_60_deg_to_yaw_90_not_120_to_minus_90() -> None
         g.tick(
             TickInputs(
                 OperatorCommand.ARM if k == 0 else OperatorCommand.NONE,
-                AutopilotStatus(now, True, 6, 0, "", 2),
+                AutopilotStatus(now, True, 3 if k == 0 else 6, 0, "", 2),  # armed in POSCTL, then OFFBOARD
                 VehicleState(now, p, q_ned_frd=quat_from_euler(0, 0, math.radians(30))),
                 SleeveEstimate(now, run.sleeve.position_ned_m, -math.pi / 2, (0.01,) * 3, 0.01, 9, now, True),
                 now,

@@ -1,5 +1,6 @@
 """The per-tick guidance: scripted approaches (loss, take-over, abort, OFFBOARD refused), and a property
-over arbitrary input sequences (NaN/inf, jumps, missing estimates, yaw wrap): no setpoint leaves the envelope.
+over arbitrary input sequences (NaN/inf, jumps, missing estimates, yaw wrap): no setpoint leaves the envelope;
+and after the estimate jumps to another sleeve, the vehicle only holds or climbs.
 """
 
 from __future__ import annotations
@@ -387,3 +388,219 @@ def test_the_memory_is_reset_by_every_new_arm() -> None:
     assert m == dataclasses.replace(
         GuidanceMemory(), t_state_entered_ns=m.t_state_entered_ns, t_last_tick_ns=m.t_last_tick_ns
     )
+
+
+# ------------------------------------------------------------------ target jumps, OFFBOARD window, take-over
+
+
+def _docked_flight() -> Flight:
+    f = Flight()
+    f.tick(OperatorCommand.ARM)
+    f.until(S.HOLD)
+    return f
+
+
+def test_a_jump_to_another_sleeve_while_docked_holds_then_aborts_and_never_follows_it() -> None:
+    """The tracker re-locks onto a sleeve 1 m east and 3 m lower (another phase of a double circuit): the
+    vehicle must not fly to it, and the envelope keeps its clearance to the sleeve it was docked on."""
+    f = _docked_flight()
+    docked = f.log[-1].setpoint
+    assert docked is not None
+    other = (SLEEVE[0], SLEEVE[1] + 1.0, SLEEVE[2] + 3.0)
+    outs = []
+    for _ in range(round((CFG.target_lost_abort_s + 2.0) * CFG.rate_hz)):
+        outs.append(f.tick(est=estimate(f.now, p=other)))
+    assert any("jumped" in n for o in outs for n in o.notes)
+    assert S.ABORT in {o.state for o in outs}
+    assert f.g.memory.sleeve is not None and f.g.memory.sleeve.p_ned_m == SLEEVE
+    for o in outs:
+        sp = o.setpoint
+        assert sp is not None
+        assert math.hypot(sp.p_ned_m[0] - docked.p_ned_m[0], sp.p_ned_m[1] - docked.p_ned_m[1]) < 1e-9
+        assert sp.p_ned_m[2] <= docked.p_ned_m[2] + 1e-9, "never lower than the docked pose"
+
+
+def test_a_small_refinement_of_the_estimate_is_still_followed() -> None:
+    f = Flight()
+    f.tick(OperatorCommand.ARM)
+    f.until(S.POSITION_ADJUST)
+    moved = (SLEEVE[0] + 0.5 * CFG.max_target_jump_m, SLEEVE[1], SLEEVE[2])
+    f.tick(est=estimate(f.now, p=moved))
+    assert f.g.memory.sleeve is not None and f.g.memory.sleeve.p_ned_m == moved
+    assert f.g.memory.t_target_lost_since_ns is None
+
+
+jumps = st.tuples(
+    st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), st.floats(0.0, 3.0),
+    st.floats(-math.pi, math.pi),
+).filter(lambda j: math.hypot(*j[:3]) > 1e-3)
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.sampled_from([S.POSITION_ADJUST, S.ALTITUDE_ADJUST, S.HOLD]), jumps, st.booleans())
+def test_after_any_jump_beyond_the_limits_the_vehicle_only_holds_or_climbs(
+    state: ApproachState, jump: tuple[float, float, float, float, float], yaw_jump: bool
+) -> None:
+    f = Flight()
+    f.tick(OperatorCommand.ARM)
+    f.until(state)
+    for _ in range(7):  # part way through the state
+        f.tick()
+    before = f.log[-1].setpoint
+    assert before is not None
+    ux, uy, uz, extra_m, dyaw = jump
+    norm = math.hypot(ux, uy, uz)
+    size = CFG.max_target_jump_m * 1.01 + extra_m
+    p = (SLEEVE[0] + ux / norm * size, SLEEVE[1] + uy / norm * size, SLEEVE[2] + uz / norm * size)
+    yaw = SLEEVE_YAW
+    if yaw_jump:  # a yaw jump alone, beyond the limit (modulo pi)
+        p = SLEEVE
+        yaw = SLEEVE_YAW + math.copysign(math.radians(CFG.max_target_jump_deg * 1.05) + abs(dyaw) / 4, dyaw)
+    for _ in range(round((CFG.target_lost_abort_s + 1.0) * CFG.rate_hz)):
+        out = f.tick(est=estimate(f.now, p=p, yaw=yaw))
+        sp = out.setpoint
+        assert sp is not None
+        assert math.hypot(sp.p_ned_m[0] - before.p_ned_m[0], sp.p_ned_m[1] - before.p_ned_m[1]) < 1e-9
+        assert sp.p_ned_m[2] <= before.p_ned_m[2] + 1e-9
+        assert math.isclose(sp.yaw_rad, before.yaw_rad, abs_tol=1e-9)
+    assert f.g.state is S.ABORT
+
+
+@dataclass
+class LaggingPx4:
+    """PX4 switches to OFFBOARD the moment it is asked (``switches``), but we learn it from its 1 Hz heartbeat
+    (each showing the mode when it was sent) or, with ``ack``, from the ACCEPTED COMMAND_ACK one tick later."""
+
+    switches: bool = True
+    ack: bool = False
+    now: int = 10**10
+    requested_at: int | None = None
+    g: Guidance = field(default_factory=lambda: Guidance(CFG))
+    p: tuple[float, float, float] = START
+
+    def tick(self, command: OperatorCommand = OperatorCommand.NONE) -> GuidanceOutput:
+        now = self.now
+        t_hb = now - (now - 3 * 10**8) % 10**9  # heartbeats at .3 s past each second
+        req = self.requested_at
+        shown = OFFBOARD if self.switches and req is not None and t_hb >= req else POSCTL
+        accepted = self.ack and self.switches and req is not None and now - req == DT_NS
+        out = self.g.tick(TickInputs(command, AutopilotStatus(t_hb, True, shown, 0, "", 2),
+                                     VehicleState(now, self.p), None, now, offboard_accepted=accepted), now)
+        if out.request_offboard:
+            self.requested_at = now
+        if out.setpoint is not None:
+            self.p = out.setpoint.p_ned_m
+        self.now += DT_NS
+        return out
+
+    def until_requested(self) -> None:
+        self.tick(OperatorCommand.ARM)
+        while self.requested_at is None:
+            self.tick()
+        # the request goes out away from a heartbeat, so that the next one is a while off
+        assert (self.requested_at - 3 * 10**8) % 10**9 != 0
+
+
+def test_an_abort_after_offboard_was_requested_but_before_the_heartbeat_shows_it_still_climbs_and_hands_back(
+) -> None:
+    px4 = LaggingPx4()
+    px4.until_requested()
+    out = px4.tick(OperatorCommand.ABORT)
+    assert not px4.g.memory.offboard_reached, "the test needs the abort inside the window"
+    assert out.state is S.ABORT and out.setpoint is not None, "PX4 may be in OFFBOARD already: keep streaming"
+    for _ in range(round(1.1 * CFG.rate_hz)):
+        assert px4.tick().state is S.ABORT
+    assert px4.g.memory.offboard_reached
+    # and it ends through ABORT -> IDLE (the daemon hands back to AUTO_LOITER on that transition)
+    for _ in range(round((CFG.target_lost_hold_s + CFG.abort_climb_m / CFG.max_speed_v_mps + CFG.abort_hold_s + 5)
+                         * CFG.rate_hz)):
+        out = px4.tick()
+        if out.state is S.IDLE:
+            assert "abort complete" in out.transition.reason
+            break
+    else:
+        raise AssertionError("the abort never completed")
+
+
+def test_an_abort_when_offboard_was_requested_but_never_entered_ends_at_the_accept_timeout() -> None:
+    px4 = LaggingPx4(switches=False)
+    px4.until_requested()
+    t_req = px4.requested_at
+    assert t_req is not None
+    assert px4.tick(OperatorCommand.ABORT).state is S.ABORT
+    while px4.g.state is S.ABORT:
+        out = px4.tick()
+    assert out.state is S.IDLE and "did not enter OFFBOARD" in out.transition.reason
+    assert (px4.now - DT_NS - t_req) * 1e-9 <= CFG.offboard_accept_timeout_s + 2 / CFG.rate_hz
+
+
+def test_an_accepted_ack_counts_as_offboard_and_the_heartbeat_sent_before_the_switch_does_not_end_it() -> None:
+    px4 = LaggingPx4(ack=True)
+    px4.until_requested()
+    out = px4.tick()  # the ACK arrives; the last heartbeat (sent before the switch) still shows POSCTL
+    assert px4.g.memory.offboard_reached and out.state is S.HOVER_IDENTIFY
+    for _ in range(5):
+        assert px4.tick().state is S.HOVER_IDENTIFY
+    assert px4.tick(OperatorCommand.ABORT).state is S.ABORT
+
+
+def test_a_heartbeat_after_offboard_showing_another_mode_still_ends_the_approach() -> None:
+    px4 = LaggingPx4(ack=True)
+    px4.until_requested()
+    px4.tick()
+    px4.switches = False  # from the next heartbeat on, PX4 shows POSCTL: the pilot took over
+    for _ in range(round(1.1 * CFG.rate_hz)):
+        out = px4.tick()
+        if out.state is S.IDLE:
+            break
+    assert out.state is S.IDLE and "left OFFBOARD" in out.transition.reason
+
+
+def test_a_mode_change_during_the_warmup_is_a_take_over_and_offboard_is_never_requested() -> None:
+    g = Guidance(CFG)
+    now = 0
+    out = g.tick(TickInputs(OperatorCommand.ARM, AutopilotStatus(now, True, POSCTL, 0, "", 2),
+                            VehicleState(now, START), None, now), now)
+    assert out.state is S.HOVER_IDENTIFY
+    now += DT_NS
+    out = g.tick(TickInputs(OperatorCommand.NONE, AutopilotStatus(now, True, 4, 5, "AUTO_RTL", 2),
+                            VehicleState(now, START), None, now), now)
+    assert out.state is S.IDLE and "switched to AUTO_RTL" in out.transition.reason
+    assert out.setpoint is None and not out.request_offboard
+
+
+def test_arming_is_refused_unless_px4_holds_position_itself() -> None:
+    for main, sub, ok in ((3, 0, True), (4, 3, True), (4, 5, False), (2, 0, False), (6, 0, False), (4, 4, False)):
+        g = Guidance(CFG)
+        out = g.tick(TickInputs(OperatorCommand.ARM, AutopilotStatus(0, True, main, sub, f"m{main}.{sub}", 2),
+                                VehicleState(0, START), None, 0), 0)
+        assert (out.state is S.HOVER_IDENTIFY) is ok, (main, sub, out.transition.reason)
+        if not ok:
+            assert "not POSCTL or AUTO_LOITER" in out.transition.reason
+
+
+def test_a_sleeve_below_the_envelope_floor_is_not_flown_to_and_the_approach_ends() -> None:
+    cfg = dataclasses.replace(CFG, max_radius_m=3.0)
+    low = (START[0] - 1.0, START[1], START[2] + 5.0)  # 5 m below the arming height: dock 4 m below > 3 m
+    f = Flight(cfg=cfg)
+    f.tick(OperatorCommand.ARM)
+    for _ in range(round((cfg.identify_timeout_s + 1.0) * cfg.rate_hz)):
+        out = f.tick(est=estimate(f.now, p=low))
+        if out.state is not S.HOVER_IDENTIFY:
+            break
+    assert out.state is S.ABORT and "outside the 3 m envelope" in out.transition.reason
+
+
+def test_an_adjustment_that_never_arrives_aborts_at_the_adjust_timeout() -> None:
+    cfg = dataclasses.replace(CFG, adjust_timeout_s=5.0)
+    f = Flight(cfg=cfg)
+    f.tick(OperatorCommand.ARM)
+    f.until(S.POSITION_ADJUST)
+    for _ in range(round(6.0 * cfg.rate_hz)):  # a vehicle that never gets there: it stays 5 m off
+        out = f.g.tick(TickInputs(OperatorCommand.NONE, AutopilotStatus(f.now, True, OFFBOARD, 0, "", 2),
+                                  VehicleState(f.now, (START[0] + 5.0, START[1], START[2])), estimate(f.now),
+                                  f.now), f.now)
+        f.now += DT_NS
+        if out.state is not S.POSITION_ADJUST:
+            break
+    assert out.state is S.ABORT and "mid waypoint not reached within 5 s" in out.transition.reason

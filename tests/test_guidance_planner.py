@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -223,3 +224,13 @@ def test_abort_holds_first_then_climbs() -> None:
 def test_feed_forward_can_be_switched_off() -> None:
     sp = setpoint_for(ApproachState.POSITION_ADJUST, _ctx(feed_forward=False), 0, CFG)
     assert sp is not None and sp.v_ned_mps is None
+
+
+def test_the_braking_deceleration_comes_from_the_configuration() -> None:
+    soft = Limits.from_config(dataclasses.replace(CFG, brake_mps2=0.1))
+    hard = Limits.from_config(dataclasses.replace(CFG, brake_mps2=2.0))
+    a = Pose((0.0, 0.0, -10.0), 0.0)
+    b = Pose((0.3, 0.0, -10.0), 0.0)
+    dt = 1.0 / CFG.rate_hz
+    # near the goal the allowed speed is sqrt(2 a d): a softer brake moves the command less per tick
+    assert step_toward(a, b, dt, soft).pose.p_ned_m[0] < step_toward(a, b, dt, hard).pose.p_ned_m[0]

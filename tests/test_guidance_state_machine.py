@@ -290,3 +290,59 @@ def test_an_abort_in_progress_ignores_link_trouble_and_repeated_aborts() -> None
     )
     assert next_state(S.ABORT, inputs, NOW, CFG) == next_state(S.ABORT, nominal(S.ABORT), NOW, CFG)
     assert next_state(S.ABORT, inputs, NOW, CFG).state is S.ABORT
+
+
+def test_an_estimate_that_jumped_from_the_sleeve_being_approached_is_a_target_problem() -> None:
+    base = dataclasses.replace(nominal(S.POSITION_ADJUST), approached=estimate())
+    assert target_problem(base, NOW, CFG) is None
+    lim = CFG.max_target_jump_m
+    near = (SLEEVE_P[0] + 0.99 * lim, SLEEVE_P[1], SLEEVE_P[2])
+    far = (SLEEVE_P[0], SLEEVE_P[1], SLEEVE_P[2] + 1.01 * lim)
+    assert target_problem(dataclasses.replace(base, estimate=estimate(p=near)), NOW, CFG) is None
+    problem = target_problem(dataclasses.replace(base, estimate=estimate(p=far)), NOW, CFG)
+    assert problem is not None and "jumped" in problem
+    turned = estimate(yaw=-math.pi / 2 + math.radians(CFG.max_target_jump_deg * 1.01))
+    assert "jumped" in (target_problem(dataclasses.replace(base, estimate=turned), NOW, CFG) or "")
+    # the same line modulo pi is no jump
+    flipped = estimate(yaw=math.pi / 2)
+    assert target_problem(dataclasses.replace(base, estimate=flipped), NOW, CFG) is None
+    # without a sleeve being approached (hover-identify) any estimate may be taken
+    assert target_problem(dataclasses.replace(base, approached=None, estimate=estimate(p=far)), NOW, CFG) is None
+
+
+def test_a_sleeve_whose_docked_pose_lies_below_the_envelope_floor_is_a_target_problem() -> None:
+    base = nominal(S.HOVER_IDENTIFY)
+    floor_z = ARM_P[2] + CFG.max_radius_m
+    at_floor = (ARM_P[0], ARM_P[1], floor_z + CFG.dock_height_m)  # docked exactly on the floor
+    assert target_problem(dataclasses.replace(base, estimate=estimate(p=at_floor)), NOW, CFG) is None
+    below = (ARM_P[0], ARM_P[1], floor_z + CFG.dock_height_m + 0.01)
+    problem = target_problem(dataclasses.replace(base, estimate=estimate(p=below)), NOW, CFG)
+    assert problem is not None and "envelope" in problem
+
+
+def test_arming_is_refused_in_modes_where_px4_does_not_hold_position_itself() -> None:
+    base = nominal(S.IDLE)
+    assert entry_refusal(base, NOW, CFG) is None
+    for main, sub in ((4, 5), (4, 4), (1, 0), (2, 0), (6, 0), (7, 0)):
+        status = AutopilotStatus(NOW, True, main, sub, f"mode {main}/{sub}", 2)
+        refusal = entry_refusal(dataclasses.replace(base, autopilot=status), NOW, CFG)
+        assert refusal is not None and "not POSCTL or AUTO_LOITER" in refusal
+
+
+def test_the_offboard_accept_timeout_comes_from_the_configuration() -> None:
+    cfg = dataclasses.replace(CFG, offboard_accept_timeout_s=1.0)
+    inputs = dataclasses.replace(nominal(S.HOVER_IDENTIFY), offboard_reached=False, autopilot=ap(mode=POSCTL),
+                                 t_offboard_requested_ns=NOW - SEC)
+    assert next_state(S.HOVER_IDENTIFY, inputs, NOW, cfg).state is S.HOVER_IDENTIFY
+    assert next_state(S.HOVER_IDENTIFY, inputs, NOW + 1, cfg).state is S.IDLE
+    assert next_state(S.HOVER_IDENTIFY, inputs, NOW + 1, CFG).state is S.HOVER_IDENTIFY
+
+
+def test_an_abort_with_offboard_requested_and_not_refused_goes_through_abort() -> None:
+    pending = dataclasses.replace(nominal(S.HOVER_IDENTIFY), offboard_reached=False, autopilot=ap(mode=POSCTL),
+                                  t_offboard_requested_ns=NOW - SEC // 2, command=OperatorCommand.ABORT)
+    assert next_state(S.HOVER_IDENTIFY, pending, NOW, CFG).state is S.ABORT
+    never = dataclasses.replace(pending, t_offboard_requested_ns=None)
+    assert next_state(S.HOVER_IDENTIFY, never, NOW, CFG).state is S.IDLE
+    refused = dataclasses.replace(pending, offboard_denied=True)
+    assert next_state(S.HOVER_IDENTIFY, refused, NOW, CFG).state is S.IDLE

@@ -192,3 +192,7 @@ def test_history_returns_none_before_its_start_and_the_newest_state_after_its_en
     assert h.at(250).p_ned_m[0] == pytest.approx(2.5)  # type: ignore[union-attr]
     assert h.at(300).p_ned_m[0] == 3.0  # type: ignore[union-attr]
     assert h.at(10_000).t_ns == 400  # type: ignore[union-attr]
+    # with an age limit, a frame later than the newest state by more than the limit gets no pose at all
+    assert h.at(500, max_age_ns=100).t_ns == 400  # type: ignore[union-attr]
+    assert h.at(501, max_age_ns=100) is None
+    assert h.at(250, max_age_ns=1).p_ned_m[0] == pytest.approx(2.5)  # type: ignore[union-attr]

@@ -94,7 +94,8 @@ async def run_daemon(cfg: Config, record: str | None) -> int:
     try:
         async with link:
             daemon = Daemon(cfg, source_factory=make_source_factory(cfg, link), link=link,
-                            perception=Perception(cfg, detector), notifier=notifier, recorder=recorder)
+                            perception=Perception(cfg, detector), notifier=notifier, recorder=recorder,
+                            stamp_on_arrival=cfg.camera.source in ("mcap", "bag"))  # recording clocks
 
             async def announce_ready() -> None:
                 await daemon.ready.wait()  # camera delivering, model loaded, link open

@@ -53,6 +53,9 @@ guidance:
   brake_mps2: 0.5
   brake_yaw_dps2: 90.0
   identify_timeout_s: 20.0
+  adjust_timeout_s: 120.0
+  max_target_jump_m: 0.3
+  max_target_jump_deg: 10.0
   position_tolerance_m: 0.05
   yaw_tolerance_deg: 2.0
   hold_time_s: 2.0

@@ -31,15 +31,19 @@ Lower-level pieces (each usable alone):
 - ``envelope``: ``apply_envelope(candidate, EnvelopeContext) -> EnvelopeResult(setpoint, modified, reason)``,
   ``envelope_bounds``, ``inside_envelope``.
 
-Behaviour in short: IDLE -ARM-> HOVER_IDENTIFY (refused unless armed, in air, link fresh) holds the arming
-pose while streaming; after ``offboard_warmup_s`` it asks for OFFBOARD (denied, or not entered within
-``OFFBOARD_ACCEPT_TIMEOUT_S`` -> IDLE); with OFFBOARD and a usable estimate -> POSITION_ADJUST (eq. 14 to the
-mid waypoint, heading along the sleeve, the nearer of the two) -> ALTITUDE_ADJUST (down to dock height) ->
-HOLD (``docked`` latches after ``hold_time_s`` within tolerance). A lost target freezes the command; lost for
-``target_lost_abort_s`` -> ABORT; link lost (``link_timeout_s``) or operator abort -> ABORT. ABORT holds
+Behaviour in short: IDLE -ARM-> HOVER_IDENTIFY (refused unless armed, in air, link fresh, and PX4 in POSCTL or
+AUTO_LOITER) holds the arming pose while streaming; after ``offboard_warmup_s`` it asks for OFFBOARD (denied, or
+not entered within ``offboard_accept_timeout_s`` -> IDLE; any other mode change before OFFBOARD, e.g. the pilot
+or an RTL failsafe -> IDLE); with OFFBOARD and a usable estimate -> POSITION_ADJUST (eq. 14 to the mid
+waypoint, heading along the sleeve, the nearer of the two) -> ALTITUDE_ADJUST (down to dock height) -> HOLD
+(``docked`` latches after ``hold_time_s`` within tolerance). A lost target freezes the command, and so does an
+estimate that jumped more than ``max_target_jump_m`` / ``max_target_jump_deg`` from the sleeve being flown to
+(another sleeve, never followed); lost for ``target_lost_abort_s`` -> ABORT; a waypoint not reached within
+``adjust_timeout_s``, link lost (``link_timeout_s``) or operator abort -> ABORT. ABORT holds
 ``target_lost_hold_s``, climbs to ``abort_climb_m`` above the last estimate (never descends), holds
-``abort_hold_s``, then IDLE (stream stops). Leaving OFFBOARD once reached, or disarming -> IDLE at once; a
-new ARM is needed to start again. Every abort before OFFBOARD was reached goes to IDLE instead of ABORT.
+``abort_hold_s``, then IDLE (stream stops; the daemon hands PX4 to AUTO_LOITER). Leaving OFFBOARD once
+reached (a PX4 ACK accepting it, or a heartbeat showing it), or disarming -> IDLE at once; a new ARM is needed
+to start again. An abort before OFFBOARD was requested (or after PX4 refused it) goes to IDLE instead of ABORT.
 """
 
 from companion.guidance.controller import Guidance, GuidanceMemory, GuidanceOutput, TickInputs, guidance_step

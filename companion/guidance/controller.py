@@ -52,6 +52,7 @@ class TickInputs:
     estimate: SleeveEstimate | None = None
     t_last_frame_ns: int | None = None
     offboard_denied: bool = False  # a COMMAND_ACK refusing our DO_SET_MODE(OFFBOARD) arrived
+    offboard_accepted: bool = False  # a COMMAND_ACK accepting it arrived (PX4 is in OFFBOARD from now)
 
 
 @dataclass(frozen=True)
@@ -62,7 +63,9 @@ class GuidanceMemory:
     t_state_entered_ns: int = 0
     t_last_tick_ns: int | None = None
     arm_pose: Pose | None = None
+    arm_mode: tuple[int, int] | None = None  # (main, sub) PX4 mode when armed
     offboard_reached: bool = False
+    t_offboard_reached_ns: int | None = None
     t_offboard_requested_ns: int | None = None
     sleeve: SleeveEstimate | None = None  # the last usable estimate (what the plan and the envelope use)
     dock_yaw_rad: float | None = None  # heading chosen for this approach (follows the estimate, never flips)
@@ -128,15 +131,18 @@ def guidance_step(mem: GuidanceMemory, tick: TickInputs, now_ns: int, cfg: Guida
 
     ap = tick.autopilot
     ap_fresh = ap is not None and ap.connected and (now_ns - ap.t_ns) * 1e-9 <= cfg.link_timeout_s
-    offboard_reached = mem.offboard_reached or (
-        mem.state in ACTIVE_STATES and ap is not None and ap_fresh and ap.offboard)
+    reached_now = mem.state in ACTIVE_STATES and (
+        (ap is not None and ap_fresh and ap.offboard) or tick.offboard_accepted)
+    offboard_reached = mem.offboard_reached or reached_now
+    t_reached = mem.t_offboard_reached_ns if mem.offboard_reached else (now_ns if reached_now else None)
     base = GuidanceInputs(
         t_state_entered_ns=mem.t_state_entered_ns, command=tick.command, autopilot=ap,
         vehicle=tick.vehicle, estimate=tick.estimate, t_last_frame_ns=tick.t_last_frame_ns,
         arm_p_ned_m=mem.arm_pose.p_ned_m if mem.arm_pose is not None else None,
         offboard_reached=offboard_reached, t_offboard_requested_ns=mem.t_offboard_requested_ns,
         offboard_denied=tick.offboard_denied, t_target_lost_since_ns=mem.t_target_lost_since_ns,
-        t_abort_top_since_ns=mem.t_abort_top_since_ns)
+        t_abort_top_since_ns=mem.t_abort_top_since_ns, t_offboard_reached_ns=t_reached, arm_mode=mem.arm_mode,
+        approached=mem.sleeve if mem.state in _TRACKING else None)
 
     # 1. the target: take a usable estimate as the new reference; track how long it has been lost
     problem = target_problem(base, now_ns, cfg)
@@ -171,17 +177,18 @@ def guidance_step(mem: GuidanceMemory, tick: TickInputs, now_ns: int, cfg: Guida
                                     dock_reached=dock_reached)
     tr = next_state(mem.state, sm_inputs, now_ns, cfg)
     state = tr.state
-    new = dataclasses.replace(mem, t_last_tick_ns=now_ns, offboard_reached=offboard_reached, sleeve=sleeve,
-                              dock_yaw_rad=dock_yaw, t_target_lost_since_ns=lost_since)
+    new = dataclasses.replace(mem, t_last_tick_ns=now_ns, offboard_reached=offboard_reached,
+                              t_offboard_reached_ns=t_reached, sleeve=sleeve, dock_yaw_rad=dock_yaw,
+                              t_target_lost_since_ns=lost_since)
     if state is not mem.state:
         new = dataclasses.replace(new, state=state, t_state_entered_ns=now_ns)
         if state is ApproachState.IDLE:
             new = GuidanceMemory(t_state_entered_ns=now_ns, t_last_tick_ns=now_ns)
         elif mem.state is ApproachState.IDLE:  # armed: a fresh approach around the current pose
             v = tick.vehicle
-            assert v is not None  # entry_refusal checked it
+            assert v is not None and ap is not None  # entry_refusal checked them
             new = GuidanceMemory(state=state, t_state_entered_ns=now_ns, t_last_tick_ns=now_ns,
-                                 arm_pose=Pose(v.p_ned_m, v.yaw_rad))
+                                 arm_pose=Pose(v.p_ned_m, v.yaw_rad), arm_mode=(ap.main_mode, ap.sub_mode))
         elif state is ApproachState.ABORT:
             assert new.arm_pose is not None
             hold = _last_pose(new.last_setpoint) or new.arm_pose

@@ -49,9 +49,8 @@ def wrap_yaw(a: float) -> float:
 _REACHED_M = 1e-6
 _REACHED_RAD = 1e-6
 # Arrival braking: near the goal the speed is capped at sqrt(2 a d), so the command (and its velocity
-# feed-forward) comes to rest smoothly instead of stopping dead at full speed. Not in GuidanceConfig yet.
-BRAKE_MPS2 = 0.5
-BRAKE_RADPS2 = math.radians(90.0)
+# feed-forward) comes to rest smoothly instead of stopping dead at full speed (``guidance.brake_mps2``,
+# ``guidance.brake_yaw_dps2``).
 
 
 @dataclass(frozen=True)
@@ -68,11 +67,13 @@ class Limits:
     speed_v_mps: float
     yaw_rate_rps: float
     step_m: float  # largest 3-D move of the command per tick
+    brake_mps2: float = 0.5  # arrival deceleration (speed near the goal capped at sqrt(2 a d))
+    brake_yaw_rps2: float = math.radians(90.0)
 
     @staticmethod
     def from_config(cfg: GuidanceConfig) -> Limits:
         return Limits(cfg.max_speed_h_mps, cfg.max_speed_v_mps, math.radians(cfg.max_yaw_rate_dps),
-                      cfg.max_step_m)
+                      cfg.max_step_m, cfg.brake_mps2, math.radians(cfg.brake_yaw_dps2))
 
 
 @dataclass(frozen=True)
@@ -128,9 +129,9 @@ def _segment_time_s(a: Pose, b: Pose, dt_s: float, lim: Limits) -> float:
     """The time the remaining segment a -> b takes at the speeds allowed now (the slowest axis decides)."""
     dx, dy, dz = (b.p_ned_m[i] - a.p_ned_m[i] for i in range(3))
     dyaw = abs(wrap_yaw(b.yaw_rad - a.yaw_rad))
-    t = max(_axis_time_s(math.hypot(dx, dy), lim.speed_h_mps, BRAKE_MPS2),
-            _axis_time_s(abs(dz), lim.speed_v_mps, BRAKE_MPS2),
-            _axis_time_s(dyaw, lim.yaw_rate_rps, BRAKE_RADPS2))
+    t = max(_axis_time_s(math.hypot(dx, dy), lim.speed_h_mps, lim.brake_mps2),
+            _axis_time_s(abs(dz), lim.speed_v_mps, lim.brake_mps2),
+            _axis_time_s(dyaw, lim.yaw_rate_rps, lim.brake_yaw_rps2))
     if dt_s > 0.0:
         t = max(t, math.sqrt(dx * dx + dy * dy + dz * dz) / lim.step_m * dt_s)
     return t

@@ -8,10 +8,17 @@ reason the daemon logs and sends as STATUSTEXT. ``entry_refusal`` says why an ar
 Timing rules (all ages are ``now_ns`` minus a timestamp; a limit is exceeded only when strictly passed,
 except the target-lost abort, which fires once the loss has lasted ``target_lost_abort_s``):
 - link lost: heartbeat or vehicle position older than ``link_timeout_s``, or the link marked disconnected;
-- target lost: no/non-finite/unconfident estimate, estimate or frames older than ``frame_stale_s``, or an
-  estimate whose waypoints would lie outside the envelope (see ``target_problem``).
-An abort before OFFBOARD was ever reached goes straight to IDLE: we were never in control, so there is
-nothing to climb and the setpoint stream simply stops.
+- target lost: no/non-finite/unconfident estimate, estimate or frames older than ``frame_stale_s``, an
+  estimate whose waypoints would lie outside the envelope, or (once the vehicle flies to it) an estimate
+  that jumped away from the sleeve being approached (see ``target_problem``);
+- OFFBOARD: "reached" once PX4 acknowledged our DO_SET_MODE(OFFBOARD) as accepted or a heartbeat showed
+  OFFBOARD; "left" only when a heartbeat that arrived after that shows another mode. Before OFFBOARD is
+  reached, a heartbeat showing a mode other than the one armed in (and other than OFFBOARD) is a take-over
+  (the pilot, or a PX4 failsafe such as RTL): the approach ends and OFFBOARD is not requested.
+An abort goes to ABORT (climb clear, hold, hand back) once OFFBOARD was reached *or requested* (PX4 may be
+in OFFBOARD before its 1 Hz heartbeat says so); only when OFFBOARD was never requested, or was refused,
+does it go straight to IDLE: we were never in control, so there is nothing to climb and the stream stops.
+The approach may be armed only while PX4 holds position itself (POSCTL or AUTO_LOITER, ``ARMABLE_MODES``).
 """
 
 from __future__ import annotations
@@ -23,9 +30,11 @@ from typing import assert_never
 
 from companion.config import GuidanceConfig
 from companion.domain import ApproachState, AutopilotStatus, SleeveEstimate, Vec3, VehicleState
+from companion.geometry import wrap_half_pi
 
 __all__ = [
     "ACTIVE_STATES",
+    "ARMABLE_MODES",
     "MAV_LANDED_STATE_IN_AIR",
     "OFFBOARD_ACCEPT_TIMEOUT_S",
     "GuidanceInputs",
@@ -41,10 +50,11 @@ __all__ = [
     "vehicle_is_finite",
 ]
 
-# After MAV_CMD_DO_SET_MODE(OFFBOARD) is sent, PX4 must be in OFFBOARD within this time, else the approach
-# ends (IDLE). Not in GuidanceConfig yet; see the report.
+# The default of ``guidance.offboard_accept_timeout_s`` (kept for callers that imported the constant).
 OFFBOARD_ACCEPT_TIMEOUT_S = 3.0
 MAV_LANDED_STATE_IN_AIR = 2  # MAV_LANDED_STATE_IN_AIR
+# (PX4 custom main mode, sub mode) the approach may be armed in: the vehicle holds its position by itself.
+ARMABLE_MODES = frozenset({(3, 0), (4, 3)})  # POSCTL, AUTO_LOITER (px4.MainMode / px4.AutoSubMode)
 
 ACTIVE_STATES = frozenset(s for s in ApproachState if s is not ApproachState.IDLE)
 
@@ -78,6 +88,9 @@ class GuidanceInputs:
     mid_reached: bool = False  # commanded and vehicle pose at the mid waypoint, within tolerance
     dock_reached: bool = False  # commanded and vehicle pose at the docked pose, within tolerance
     t_abort_top_since_ns: int | None = None  # ABORT: when the climb reached its top (None: not yet)
+    t_offboard_reached_ns: int | None = None  # when OFFBOARD was reached (a heartbeat before it says nothing)
+    arm_mode: tuple[int, int] | None = None  # (main, sub) PX4 mode the approach was armed in
+    approached: SleeveEstimate | None = None  # the sleeve being flown to (POSITION_ADJUST on), for jumps
 
 
 @dataclass(frozen=True)
@@ -155,10 +168,20 @@ def target_problem(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> 
         return f"sleeve not seen for {seen_age:.2f} s"
     arm = inputs.arm_p_ned_m
     if arm is not None:
-        dh = math.hypot(e.p_ned_m[0] - arm[0], e.p_ned_m[1] - arm[1])
-        z_mid = e.p_ned_m[2] - cfg.dock_height_m - cfg.delta_m
-        if dh > cfg.max_radius_m or z_mid < arm[2] - cfg.max_radius_m:
+        # the waypoints' body origin: the sleeve minus the rotated docking point, raised by the height
+        dp = cfg.dock_point_body_m
+        dh = math.hypot(e.p_ned_m[0] - arm[0], e.p_ned_m[1] - arm[1]) + math.hypot(dp[0], dp[1])
+        z_mid = e.p_ned_m[2] - dp[2] - cfg.dock_height_m - cfg.delta_m
+        z_dock = e.p_ned_m[2] - dp[2] - cfg.dock_height_m
+        if dh > cfg.max_radius_m or z_mid < arm[2] - cfg.max_radius_m or z_dock > arm[2] + cfg.max_radius_m:
             return f"sleeve estimate outside the {cfg.max_radius_m:g} m envelope around the arming position"
+    ref = inputs.approached
+    if ref is not None:
+        jump_m = math.dist(e.p_ned_m, ref.p_ned_m)
+        jump_deg = math.degrees(abs(wrap_half_pi(e.yaw_rad - ref.yaw_rad)))
+        if not (jump_m <= cfg.max_target_jump_m and jump_deg <= cfg.max_target_jump_deg):
+            return (f"sleeve estimate jumped {jump_m:.2f} m / {jump_deg:.0f} deg from the sleeve being "
+                    "approached")
     return None
 
 
@@ -182,6 +205,8 @@ def entry_refusal(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> s
         return "vehicle not armed"
     if ap.landed_state != MAV_LANDED_STATE_IN_AIR:
         return f"vehicle not in air (landed state {ap.landed_state})"
+    if (ap.main_mode, ap.sub_mode) not in ARMABLE_MODES:
+        return f"autopilot in {ap.mode_name or ap.main_mode}, not POSCTL or AUTO_LOITER"
     return None
 
 
@@ -194,8 +219,13 @@ def should_request_offboard(state: ApproachState, inputs: GuidanceInputs, now_ns
             and link_problem(inputs, now_ns, cfg) is None)
 
 
+def _maybe_in_offboard(inputs: GuidanceInputs) -> bool:
+    """PX4 is, or may already be, in OFFBOARD: reached, or requested and not refused."""
+    return inputs.offboard_reached or (inputs.t_offboard_requested_ns is not None and not inputs.offboard_denied)
+
+
 def _abort(inputs: GuidanceInputs, reason: str) -> Transition:
-    if inputs.offboard_reached:
+    if _maybe_in_offboard(inputs):
         return Transition(ApproachState.ABORT, f"abort: {reason}")
     return Transition(ApproachState.IDLE, f"approach ended before OFFBOARD: {reason}")
 
@@ -206,19 +236,26 @@ def _common_exit(state: ApproachState, inputs: GuidanceInputs, now_ns: int,
     ap = inputs.autopilot
     ap_fresh = _autopilot_problem(ap, now_ns, cfg) is None
     if ap_fresh and ap is not None:
-        if inputs.offboard_reached and not ap.offboard:
-            mode = ap.mode_name or str(ap.main_mode)
+        mode = ap.mode_name or str(ap.main_mode)
+        t_reached = inputs.t_offboard_reached_ns
+        if inputs.offboard_reached and not ap.offboard and (t_reached is None or ap.t_ns > t_reached):
             return Transition(ApproachState.IDLE, f"autopilot left OFFBOARD (now {mode}): approach ended, "
                                                   "re-arm to start again")
         if not ap.armed:
             return Transition(ApproachState.IDLE, "vehicle disarmed: approach ended")
+        if not inputs.offboard_reached and not ap.offboard:
+            now_mode = (ap.main_mode, ap.sub_mode)
+            taken = now_mode != inputs.arm_mode if inputs.arm_mode is not None else now_mode not in ARMABLE_MODES
+            if taken:
+                return Transition(ApproachState.IDLE, f"autopilot switched to {mode} before OFFBOARD: "
+                                                      "approach ended")
     if not inputs.offboard_reached:
         if inputs.offboard_denied:
             return Transition(ApproachState.IDLE, "autopilot denied OFFBOARD: approach ended")
         if (inputs.t_offboard_requested_ns is not None
-                and _age_s(now_ns, inputs.t_offboard_requested_ns) > OFFBOARD_ACCEPT_TIMEOUT_S):
+                and _age_s(now_ns, inputs.t_offboard_requested_ns) > cfg.offboard_accept_timeout_s):
             return Transition(ApproachState.IDLE, f"autopilot did not enter OFFBOARD within "
-                                                  f"{OFFBOARD_ACCEPT_TIMEOUT_S:g} s: approach ended")
+                                                  f"{cfg.offboard_accept_timeout_s:g} s: approach ended")
     if state is ApproachState.ABORT:
         return None  # an abort in progress carries on through operator aborts and link trouble
     if inputs.command is OperatorCommand.ABORT:
@@ -234,6 +271,12 @@ def _lost_abort(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> Tra
     if lost >= cfg.target_lost_abort_s:
         problem = target_problem(inputs, now_ns, cfg)
         return _abort(inputs, f"target lost for {lost:.1f} s ({problem})")
+    return None
+
+
+def _adjust_timeout(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig, what: str) -> Transition | None:
+    if _age_s(now_ns, inputs.t_state_entered_ns) > cfg.adjust_timeout_s:
+        return _abort(inputs, f"{what} not reached within {cfg.adjust_timeout_s:g} s")
     return None
 
 
@@ -274,14 +317,14 @@ def next_state(state: ApproachState, inputs: GuidanceInputs, now_ns: int, cfg: G
             if inputs.mid_reached and target_problem(inputs, now_ns, cfg) is None:
                 return Transition(ApproachState.ALTITUDE_ADJUST,
                                   "mid waypoint reached: descending to dock height")
-            return stay
+            return _adjust_timeout(inputs, now_ns, cfg, "mid waypoint") or stay
         case ApproachState.ALTITUDE_ADJUST:
             lost = _lost_abort(inputs, now_ns, cfg)
             if lost is not None:
                 return lost
             if inputs.dock_reached and target_problem(inputs, now_ns, cfg) is None:
                 return Transition(ApproachState.HOLD, "docking height reached: holding the docked pose")
-            return stay
+            return _adjust_timeout(inputs, now_ns, cfg, "docking height") or stay
         case ApproachState.HOLD:
             lost = _lost_abort(inputs, now_ns, cfg)
             return lost if lost is not None else stay

@@ -47,16 +47,18 @@ class StateHistory:
     def latest(self) -> VehicleState | None:
         return self._states[-1] if self._states else None
 
-    def at(self, t_ns: int) -> VehicleState | None:
+    def at(self, t_ns: int, max_age_ns: int | None = None) -> VehicleState | None:
         """The state at ``t_ns``.
 
         Inside the history: interpolated (the result carries ``t_ns``). After the newest state: the newest
-        state itself, unchanged (no extrapolation; its ``t_ns`` tells the caller how old it is). Before the
-        oldest state, or with no history: None.
+        state itself, unchanged (no extrapolation; its ``t_ns`` tells the caller how old it is), or None when
+        it is more than ``max_age_ns`` older than ``t_ns``. Before the oldest state, or with no history: None.
         """
         if not self._states:
             return None
         if t_ns >= self._times[-1]:
+            if max_age_ns is not None and t_ns - self._times[-1] > max_age_ns:
+                return None
             return self._states[-1]
         if t_ns < self._times[0]:
             return None

@@ -261,9 +261,10 @@ class MavLink:
     def vehicle_state_latest(self) -> VehicleState | None:
         return self._history.latest()
 
-    def vehicle_state_at(self, t_ns: int) -> VehicleState | None:
-        """Interpolated state at ``t_ns`` (see ``StateHistory.at``: newest state if later, None if older)."""
-        return self._history.at(t_ns)
+    def vehicle_state_at(self, t_ns: int, max_age_s: float | None = None) -> VehicleState | None:
+        """Interpolated state at ``t_ns`` (see ``StateHistory.at``: newest state if later, None if older).
+        With ``max_age_s``: None also when ``t_ns`` is more than that after the newest state."""
+        return self._history.at(t_ns, None if max_age_s is None else round(max_age_s * 1e9))
 
     # ------------------------------------------------------------------------------------------ writing
 
@@ -316,15 +317,21 @@ class MavLink:
         self._send(lambda c: c.named_value_float(t, name, float(value)))
 
     async def request_offboard(self, timeout_s: float = 1.0) -> bool:
-        """Ask PX4 for OFFBOARD; True when it acknowledges ACCEPTED. Stream setpoints first (> 2 Hz)."""
+        """Ask PX4 for OFFBOARD; True when it acknowledges ACCEPTED. Stream setpoints first (> 2 Hz).
+        (``request_mode_result(MainMode.OFFBOARD)`` tells a refusal from silence.)"""
         return await self.request_mode(int(MainMode.OFFBOARD), 0, timeout_s)
 
     async def request_mode(self, main_mode: int, sub_mode: int = 0, timeout_s: float = 1.0,
                            resend_s: float = 0.25) -> bool:
+        """``request_mode_result`` reduced to: True only for MAV_RESULT_ACCEPTED (False: refused or silent)."""
+        return await self.request_mode_result(main_mode, sub_mode, timeout_s, resend_s) == MavResult.ACCEPTED
+
+    async def request_mode_result(self, main_mode: int, sub_mode: int = 0, timeout_s: float = 1.0,
+                                  resend_s: float = 0.25) -> int | None:
         """MAV_CMD_DO_SET_MODE(param1 = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 = main, param3 = sub).
 
         Resent with an incremented confirmation every ``resend_s`` until an ACK comes or ``timeout_s`` passes.
-        True only for MAV_RESULT_ACCEPTED (IN_PROGRESS keeps waiting); False on refusal or silence.
+        Returns the final MAV_RESULT (IN_PROGRESS keeps waiting), or None when no ACK came.
         """
         result = await self._command_autopilot(int(MavCmd.DO_SET_MODE),
                                                (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main_mode),
@@ -332,10 +339,9 @@ class MavLink:
         name = mode_name(main_mode, sub_mode)
         if result is None:
             log.warning("mavlink: no COMMAND_ACK for mode %s within %.1f s", name, timeout_s)
-            return False
-        if result != MavResult.ACCEPTED:
+        elif result != MavResult.ACCEPTED:
             log.warning("mavlink: autopilot refused mode %s: %s", name, _result_name(result))
-        return result == MavResult.ACCEPTED
+        return result
 
     async def _command_autopilot(self, command: int, params: tuple[float, ...], timeout_s: float,
                                  resend_s: float) -> int | None:
