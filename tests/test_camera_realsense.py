@@ -123,3 +123,16 @@ def test_live_camera_absent_is_a_clear_camera_error_at_once() -> None:
         read_all(RealSenseSource(serial=None))
     with pytest.raises(CameraError, match="no RealSense device connected"):
         read_all(RealSenseSource(serial="123456789012"))
+
+
+def test_live_frames_are_back_dated_to_their_global_timestamp_and_nothing_else() -> None:
+    from companion.camera.realsense import MAX_BACKDATE_S, live_capture_ns
+
+    mono, wall = 5_000_000_000, 1_700_000_000_000_000_000
+    taken_ms = (wall - 40_000_000) / 1e6  # 40 ms ago on the wall clock
+    assert live_capture_ns(mono, wall, taken_ms, True) == mono - 40_000_000
+    assert live_capture_ns(mono, wall, taken_ms, False) == mono  # hardware clock: arrival time
+    future_ms = (wall + 5_000_000) / 1e6
+    assert live_capture_ns(mono, wall, future_ms, True) == mono  # a clock step: not trusted
+    ancient_ms = (wall - round((MAX_BACKDATE_S + 0.1) * 1e9)) / 1e6
+    assert live_capture_ns(mono, wall, ancient_ms, True) == mono

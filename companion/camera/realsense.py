@@ -6,7 +6,9 @@ repeat, not real time, so no frame is skipped however slow the consumer). Depth 
 ``rs.align`` and scaled to metres with the depth scale; intrinsics come from the colour stream profile.
 
 Timestamps: a recording keeps its own frame timestamps (``get_timestamp`` ms -> ns); live frames are stamped
-with ``time.monotonic_ns()`` on arrival, the clock the rest of companion uses.
+on ``time.monotonic_ns()``, the clock the rest of companion uses, back-dated to the colour frame's own
+timestamp when librealsense gives it in the global (host-synchronised) time domain, so that the vehicle pose
+an observation is placed with is the pose at capture, not after alignment (``live_capture_ns``).
 
 pyrealsense2 is imported only here, when a source opens.
 """
@@ -28,7 +30,24 @@ from companion.config import CameraConfig
 from companion.domain import CameraIntrinsics, RGBDFrame
 from companion.errors import CameraError, FrameTimeoutError, RecordingError
 
-__all__ = ["RECORDING_SUFFIXES", "RealSenseSource", "import_pyrealsense2"]
+__all__ = ["RECORDING_SUFFIXES", "RealSenseSource", "import_pyrealsense2", "live_capture_ns"]
+
+MAX_BACKDATE_S = 0.5  # a frame timestamp further in the past than this (or in the future) is not trusted
+
+
+def live_capture_ns(mono_now_ns: int, wall_now_ns: int, frame_ts_ms: float, global_domain: bool) -> int:
+    """A live frame's capture time on the monotonic clock.
+
+    ``frame_ts_ms`` in librealsense's global time domain is on the host's wall clock: the frame was taken
+    ``wall_now - frame_ts`` ago. Other domains (hardware clock, no metadata) and implausible ages (negative,
+    or over ``MAX_BACKDATE_S``, e.g. a wall-clock step) give the arrival time ``mono_now_ns``.
+    """
+    if not global_domain:
+        return mono_now_ns
+    age_ns = wall_now_ns - round(frame_ts_ms * 1e6)
+    if 0 <= age_ns <= MAX_BACKDATE_S * 1e9:
+        return mono_now_ns - age_ns
+    return mono_now_ns
 
 log = logging.getLogger(__name__)
 RECORDING_SUFFIXES = (".bag", ".db3")
@@ -251,7 +270,11 @@ class RealSenseSource(BaseSource):
             raise CameraError(f"{self.description}: aligned depth {d.shape[1]}x{d.shape[0]} does not match "
                               f"colour {bgr.shape[1]}x{bgr.shape[0]} / intrinsics {K.width_px}x{K.height_px}")
         depth_m = d.astype(np.float32) * np.float32(self.depth_scale_m or 0.001)
-        t_ns = round(color.get_timestamp() * 1e6) if self._playback is not None else time.monotonic_ns()
+        if self._playback is not None:
+            t_ns = round(color.get_timestamp() * 1e6)
+        else:
+            global_domain = color.get_frame_timestamp_domain() == rs.timestamp_domain.global_time
+            t_ns = live_capture_ns(time.monotonic_ns(), time.time_ns(), float(color.get_timestamp()), global_domain)
         return RGBDFrame(bgr, depth_m.astype(np.float32, copy=False), K, int(t_ns), seq)
 
     async def _frames(self) -> AsyncIterator[RGBDFrame]:
