@@ -307,6 +307,11 @@ def _cross_check(cfg: Config, where: str) -> None:
                           f"({g.dock_height_m:g}), got {g.min_clearance_m:g}")
     if g.target_lost_abort_s < g.target_lost_hold_s:
         raise ConfigError(f"{where}: guidance.target_lost_abort_s: expected at least target_lost_hold_s")
+    if g.offboard_accept_timeout_s <= cfg.mavlink.heartbeat_timeout_s:
+        # PX4's heartbeat (1 Hz) must have had the time to show OFFBOARD before we conclude it never came
+        raise ConfigError(f"{where}: guidance.offboard_accept_timeout_s: expected more than "
+                          f"mavlink.heartbeat_timeout_s ({cfg.mavlink.heartbeat_timeout_s:g}), "
+                          f"got {g.offboard_accept_timeout_s:g}")
     lo, hi = cfg.localization.expected_length_m
     if not 0 < lo < hi:
         raise ConfigError(f"{where}: localization.expected_length_m: expected 0 < min < max, got {lo}, {hi}")

@@ -28,7 +28,7 @@ from typing import Any
 
 from companion.camera.base import BaseSource
 from companion.config import Config
-from companion.domain import ApproachState, RGBDFrame, Setpoint
+from companion.domain import ApproachState, AutopilotStatus, RGBDFrame, Setpoint
 from companion.errors import CameraError, CompanionError, FrameTimeoutError, LinkError
 from companion.guidance import Guidance, GuidanceInputs, OperatorCommand, TickInputs, entry_refusal
 from companion.mailbox import Mailbox
@@ -46,6 +46,12 @@ log = logging.getLogger("companion.daemon")
 AUTO_LOITER_SUB_MODE = 3
 # An observation is placed with the vehicle pose at the frame's time; a pose more than this older is none.
 MAX_POSE_AGE_S = 0.2
+# PX4 switches modes within milliseconds of a DO_SET_MODE; a heartbeat arriving later than this after our
+# OFFBOARD request shows the mode PX4 chose. Earlier ones (or none) leave it open: PX4 may be following us.
+HEARTBEAT_AFTER_REQUEST_S = 0.2
+# After the approach ended, a heartbeat showing OFFBOARD this soon after our request means PX4 switched
+# on our request with no stream left: hand it to AUTO_LOITER rather than to its offboard-loss failsafe.
+ORPHANED_OFFBOARD_S = 5.0
 
 
 @dataclass
@@ -101,6 +107,8 @@ class Daemon:
         self._pending: OperatorCommand = OperatorCommand.NONE
         self._offboard_denied = False
         self._offboard_accepted = False
+        self._t_offboard_request_ns: int | None = None  # our latest OFFBOARD request not refused by PX4
+        self._offboard_request_task: asyncio.Task[None] | None = None
         self._last_tick_wall = 0.0
         self._last_camera_wall = 0.0
         # (frame t_ns, arrival) of the newest perception result that has not reached a setpoint yet
@@ -257,7 +265,10 @@ class Daemon:
                 self.stats.capture_to_setpoint_ms.append((sent - t_capture) / 1e6)
                 self._awaiting_setpoint_for = None
         if out.request_offboard:
-            self._spawn(self._request_offboard())
+            self._t_offboard_request_ns = self.clock()
+            self._offboard_request_task = self._spawn(self._request_offboard())
+        if out.state is ApproachState.IDLE:
+            self._check_orphaned_offboard(inputs.autopilot, now)
         if self.recorder is not None:
             self.recorder.json(TOPIC_TICK, "companion.Tick", {
                 "now_ns": now, "command": cmd.name, "autopilot": inputs.autopilot, "vehicle": inputs.vehicle,
@@ -274,6 +285,10 @@ class Daemon:
         self.stats.states.append((now, after.name, reason))
         self.link.set_approach_state(after)
         self.notifier.status(f"approach {after.name}")
+        task = self._offboard_request_task
+        if after is not ApproachState.HOVER_IDENTIFY and task is not None and not task.done():
+            # never let a resend of the request switch PX4 to OFFBOARD after we stopped wanting it
+            task.cancel()
         if before is ApproachState.ABORT and after is ApproachState.IDLE:
             # the abort is over and we stop streaming: hand back to PX4's hold rather than to its
             # offboard-loss failsafe (a pilot take-over goes to IDLE from other states and is left alone)
@@ -284,9 +299,27 @@ class Daemon:
             self.recorder.json(TOPIC_STATE, "companion.StateChange",
                                {"from": before.name, "to": after.name, "reason": reason}, now)
 
+    def px4_may_follow_us(self, status: AutopilotStatus | None) -> bool:
+        """PX4 is in OFFBOARD, or may be: our request was not refused and no heartbeat since tells otherwise."""
+        if status is None:
+            return False
+        if status.offboard:
+            return True
+        t_req = self._t_offboard_request_ns
+        return t_req is not None and status.t_ns <= t_req + HEARTBEAT_AFTER_REQUEST_S * 1e9
+
+    def _check_orphaned_offboard(self, status: AutopilotStatus | None, now: int) -> None:
+        t_req = self._t_offboard_request_ns
+        if (t_req is not None and status is not None and status.offboard and status.connected
+                and status.t_ns > t_req and (now - t_req) * 1e-9 <= ORPHANED_OFFBOARD_S):
+            log.warning("PX4 is in OFFBOARD after the approach ended (our request): handing it to AUTO_LOITER")
+            self._t_offboard_request_ns = None  # once
+            self._spawn(self._hand_back())
+
     async def _hand_back(self) -> None:
         status = self.link.autopilot_status(self.clock())
-        if status is not None and status.offboard:
+        if self.px4_may_follow_us(status):
+            self._t_offboard_request_ns = None  # handed back: nothing of ours left to clean up
             ok = await self.link.request_mode(int(MainMode.AUTO), AUTO_LOITER_SUB_MODE, timeout_s=1.0)
             log.info("approach ended: PX4 hold (AUTO_LOITER) %s", "accepted" if ok else "NOT acknowledged")
 
@@ -294,12 +327,15 @@ class Daemon:
         result = await self.link.request_mode_result(int(MainMode.OFFBOARD), 0, timeout_s=1.0)
         if result == MavResult.ACCEPTED:
             self._offboard_accepted = True
+            if self.guidance.state is ApproachState.IDLE:  # the approach ended meanwhile: do not keep it
+                await self._hand_back()
         elif result is None:
             # PX4 may have switched and its ACK been lost: its heartbeat decides (guidance's accept timeout)
             log.warning("PX4 did not acknowledge OFFBOARD; waiting for its heartbeat to show the mode")
         else:
             log.warning("PX4 refused OFFBOARD")
             self._offboard_denied = True
+            self._t_offboard_request_ns = None
 
     async def _telemetry(self) -> None:
         res = self._last_result
@@ -342,7 +378,7 @@ class Daemon:
                  float(np.percentile(f2s, 99)) if f2s.size else float("nan"),
                  st.setpoints, st.camera_restarts, st.task_crashes)
 
-    def _spawn(self, aw: Awaitable[Any]) -> None:
+    def _spawn(self, aw: Awaitable[Any]) -> asyncio.Task[None]:
         assert self._tg is not None
 
         async def guarded() -> None:
@@ -353,7 +389,7 @@ class Daemon:
             except Exception as err:  # a failed send must not tear down the task group
                 log.warning("send failed: %s", err)
 
-        self._tg.create_task(guarded())
+        return self._tg.create_task(guarded())
 
     # ---------------------------------------------------------------------------------------- commands
 
@@ -387,7 +423,7 @@ class Daemon:
             log.info("stopping: ending the approach (%s) and asking PX4 to hold", state.name)
             self.link.set_approach_state(ApproachState.ABORT)
             status = self.link.autopilot_status(self.clock())
-            if status is not None and status.offboard:
+            if self.px4_may_follow_us(status):
                 with contextlib.suppress(Exception):
                     await self.link.request_mode(int(MainMode.AUTO), AUTO_LOITER_SUB_MODE, timeout_s=1.0)
             with contextlib.suppress(Exception):

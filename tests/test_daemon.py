@@ -154,3 +154,32 @@ def test_an_offboard_request_nobody_answers_is_not_taken_as_a_refusal():
 
     daemon = asyncio.run(main())
     assert not daemon._offboard_denied and not daemon._offboard_accepted
+
+
+def test_a_frame_later_than_the_newest_pose_by_more_than_the_pose_age_limit_gets_no_pose():
+    """A camera clock an hour ahead of the position stream: the newest pose is an hour older than every frame,
+    and an observation is never placed with it (``MAX_POSE_AGE_S``)."""
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, guidance=dataclasses.replace(cfg.guidance, identify_timeout_s=3.0))
+    out = asyncio.run(_bench(cfg, "oracle", run_for_s=6.0, camera_clock_behind_s=-3600.0))
+    daemon: Daemon = out["daemon"]  # type: ignore[assignment]
+    assert daemon.stats.frames_processed > 0 and daemon.stats.observations == 0
+    assert "POSITION_ADJUST" not in [s for _, s, _ in daemon.stats.states]
+
+
+def test_px4_may_follow_us_until_a_heartbeat_after_our_request_says_otherwise():
+    from companion.daemon import HEARTBEAT_AFTER_REQUEST_S
+    from companion.domain import AutopilotStatus
+
+    cfg = Config()
+    daemon = Daemon(cfg, source_factory=lambda: None, link=MavLink(cfg.mavlink),  # type: ignore[arg-type, return-value]
+                    perception=Perception(cfg, CrashingDetector()))
+    t_req = 10**10
+    before = AutopilotStatus(t_req - 10**8, True, int(MainMode.POSCTL), 0, "POSCTL", 2)
+    after = dataclasses.replace(before, t_ns=t_req + round(HEARTBEAT_AFTER_REQUEST_S * 1e9) + 1)
+    offboard = dataclasses.replace(before, main_mode=int(MainMode.OFFBOARD))
+    assert not daemon.px4_may_follow_us(before) and daemon.px4_may_follow_us(offboard)
+    assert not daemon.px4_may_follow_us(None)
+    daemon._t_offboard_request_ns = t_req
+    assert daemon.px4_may_follow_us(before), "no heartbeat since the request: PX4 may have switched"
+    assert not daemon.px4_may_follow_us(after), "a later heartbeat shows PX4 did not switch"

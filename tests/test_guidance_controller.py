@@ -544,16 +544,22 @@ def test_an_accepted_ack_counts_as_offboard_and_the_heartbeat_sent_before_the_sw
     assert px4.tick(OperatorCommand.ABORT).state is S.ABORT
 
 
-def test_a_heartbeat_after_offboard_showing_another_mode_still_ends_the_approach() -> None:
+def test_an_ack_never_confirmed_by_a_heartbeat_ends_the_approach_at_the_accept_timeout() -> None:
+    """Accepted, but the pilot switched back before a heartbeat showed OFFBOARD (indistinguishable from the
+    ACK-before-status race for a moment): nothing moves (POSITION_ADJUST needs a heartbeat showing OFFBOARD),
+    and once the heartbeats had the time to show it, the approach ends."""
     px4 = LaggingPx4(ack=True)
     px4.until_requested()
+    t_req = px4.requested_at
+    assert t_req is not None
     px4.tick()
-    px4.switches = False  # from the next heartbeat on, PX4 shows POSCTL: the pilot took over
-    for _ in range(round(1.1 * CFG.rate_hz)):
+    px4.switches = False  # from the next heartbeat on, PX4 shows POSCTL
+    start = px4.p
+    while px4.g.state is S.HOVER_IDENTIFY:
         out = px4.tick()
-        if out.state is S.IDLE:
-            break
-    assert out.state is S.IDLE and "left OFFBOARD" in out.transition.reason
+        assert px4.p == start
+    assert out.state is S.IDLE and "did not enter OFFBOARD" in out.transition.reason
+    assert (px4.now - DT_NS - t_req) * 1e-9 <= CFG.offboard_accept_timeout_s + 2 / CFG.rate_hz
 
 
 def test_a_mode_change_during_the_warmup_is_a_take_over_and_offboard_is_never_requested() -> None:
@@ -604,3 +610,44 @@ def test_an_adjustment_that_never_arrives_aborts_at_the_adjust_timeout() -> None
         if out.state is not S.POSITION_ADJUST:
             break
     assert out.state is S.ABORT and "mid waypoint not reached within 5 s" in out.transition.reason
+
+
+def test_a_heartbeat_right_after_the_ack_still_showing_the_old_mode_is_not_a_take_over() -> None:
+    """PX4 publishes the ACK a few ms before its new status: the next heartbeat may still show POSCTL."""
+    g = Guidance(CFG)
+    now = 0
+
+    def tick(mode: int, accepted: bool = False, cmd: OperatorCommand = OperatorCommand.NONE) -> GuidanceOutput:
+        nonlocal now
+        out = g.tick(TickInputs(cmd, AutopilotStatus(now, True, mode, 0, "", 2), VehicleState(now, START), None,
+                                now, offboard_accepted=accepted), now)
+        now += DT_NS
+        return out
+
+    tick(POSCTL, cmd=OperatorCommand.ARM)
+    while not tick(POSCTL).request_offboard:
+        pass
+    assert tick(POSCTL, accepted=True).state is S.HOVER_IDENTIFY  # ACK
+    for _ in range(3):
+        assert tick(POSCTL).state is S.HOVER_IDENTIFY  # heartbeats sent before the switch, arriving now
+    assert tick(OFFBOARD).state is S.HOVER_IDENTIFY and g.memory.offboard_seen
+    out = tick(POSCTL)  # now it is real: the pilot switched back
+    assert out.state is S.IDLE and "left OFFBOARD" in out.transition.reason
+
+
+def test_an_estimate_walking_away_in_small_steps_is_not_followed_beyond_the_jump_limit() -> None:
+    f = _docked_flight()
+    docked = f.log[-1].setpoint
+    assert docked is not None
+    states = []
+    for k in range(1, 41):  # 0.1 m further east every 5 ticks: 4 m in all
+        p = (SLEEVE[0], SLEEVE[1] + 0.1 * (k // 5 + 1), SLEEVE[2])
+        for _ in range(5):
+            out = f.tick(est=estimate(f.now, p=p))
+            states.append(out.state)
+            sp = out.setpoint
+            assert sp is not None
+            assert sp.p_ned_m[1] - docked.p_ned_m[1] <= CFG.max_target_jump_m + 1e-9
+    assert f.g.memory.sleeve is not None
+    assert math.dist(f.g.memory.sleeve.p_ned_m, SLEEVE) <= CFG.max_target_jump_m
+    assert any("jumped" in n for o in f.log for n in o.notes)

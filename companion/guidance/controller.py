@@ -64,10 +64,11 @@ class GuidanceMemory:
     t_last_tick_ns: int | None = None
     arm_pose: Pose | None = None
     arm_mode: tuple[int, int] | None = None  # (main, sub) PX4 mode when armed
-    offboard_reached: bool = False
-    t_offboard_reached_ns: int | None = None
+    offboard_reached: bool = False  # PX4 accepted our OFFBOARD request, or a heartbeat showed OFFBOARD
+    offboard_seen: bool = False  # a heartbeat showed OFFBOARD
     t_offboard_requested_ns: int | None = None
     sleeve: SleeveEstimate | None = None  # the last usable estimate (what the plan and the envelope use)
+    identified: SleeveEstimate | None = None  # the estimate when POSITION_ADJUST began (the jump reference)
     dock_yaw_rad: float | None = None  # heading chosen for this approach (follows the estimate, never flips)
     last_setpoint: Setpoint | None = None  # the last emitted (enveloped) setpoint
     t_target_lost_since_ns: int | None = None
@@ -131,18 +132,17 @@ def guidance_step(mem: GuidanceMemory, tick: TickInputs, now_ns: int, cfg: Guida
 
     ap = tick.autopilot
     ap_fresh = ap is not None and ap.connected and (now_ns - ap.t_ns) * 1e-9 <= cfg.link_timeout_s
-    reached_now = mem.state in ACTIVE_STATES and (
-        (ap is not None and ap_fresh and ap.offboard) or tick.offboard_accepted)
-    offboard_reached = mem.offboard_reached or reached_now
-    t_reached = mem.t_offboard_reached_ns if mem.offboard_reached else (now_ns if reached_now else None)
+    active = mem.state in ACTIVE_STATES
+    offboard_seen = mem.offboard_seen or (active and ap is not None and ap_fresh and ap.offboard)
+    offboard_reached = mem.offboard_reached or offboard_seen or (active and tick.offboard_accepted)
     base = GuidanceInputs(
         t_state_entered_ns=mem.t_state_entered_ns, command=tick.command, autopilot=ap,
         vehicle=tick.vehicle, estimate=tick.estimate, t_last_frame_ns=tick.t_last_frame_ns,
         arm_p_ned_m=mem.arm_pose.p_ned_m if mem.arm_pose is not None else None,
         offboard_reached=offboard_reached, t_offboard_requested_ns=mem.t_offboard_requested_ns,
         offboard_denied=tick.offboard_denied, t_target_lost_since_ns=mem.t_target_lost_since_ns,
-        t_abort_top_since_ns=mem.t_abort_top_since_ns, t_offboard_reached_ns=t_reached, arm_mode=mem.arm_mode,
-        approached=mem.sleeve if mem.state in _TRACKING else None)
+        t_abort_top_since_ns=mem.t_abort_top_since_ns, offboard_acked_only=offboard_reached and not offboard_seen,
+        arm_mode=mem.arm_mode, approached=mem.identified if mem.state in _TRACKING else None)
 
     # 1. the target: take a usable estimate as the new reference; track how long it has been lost
     problem = target_problem(base, now_ns, cfg)
@@ -178,7 +178,7 @@ def guidance_step(mem: GuidanceMemory, tick: TickInputs, now_ns: int, cfg: Guida
     tr = next_state(mem.state, sm_inputs, now_ns, cfg)
     state = tr.state
     new = dataclasses.replace(mem, t_last_tick_ns=now_ns, offboard_reached=offboard_reached,
-                              t_offboard_reached_ns=t_reached, sleeve=sleeve, dock_yaw_rad=dock_yaw,
+                              offboard_seen=offboard_seen, sleeve=sleeve, dock_yaw_rad=dock_yaw,
                               t_target_lost_since_ns=lost_since)
     if state is not mem.state:
         new = dataclasses.replace(new, state=state, t_state_entered_ns=now_ns)
@@ -189,6 +189,8 @@ def guidance_step(mem: GuidanceMemory, tick: TickInputs, now_ns: int, cfg: Guida
             assert v is not None and ap is not None  # entry_refusal checked them
             new = GuidanceMemory(state=state, t_state_entered_ns=now_ns, t_last_tick_ns=now_ns,
                                  arm_pose=Pose(v.p_ned_m, v.yaw_rad), arm_mode=(ap.main_mode, ap.sub_mode))
+        elif state is ApproachState.POSITION_ADJUST and mem.state is ApproachState.HOVER_IDENTIFY:
+            new = dataclasses.replace(new, identified=sleeve)
         elif state is ApproachState.ABORT:
             assert new.arm_pose is not None
             hold = _last_pose(new.last_setpoint) or new.arm_pose

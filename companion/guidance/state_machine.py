@@ -12,8 +12,9 @@ except the target-lost abort, which fires once the loss has lasted ``target_lost
   estimate whose waypoints would lie outside the envelope, or (once the vehicle flies to it) an estimate
   that jumped away from the sleeve being approached (see ``target_problem``);
 - OFFBOARD: "reached" once PX4 acknowledged our DO_SET_MODE(OFFBOARD) as accepted or a heartbeat showed
-  OFFBOARD; "left" only when a heartbeat that arrived after that shows another mode. Before OFFBOARD is
-  reached, a heartbeat showing a mode other than the one armed in (and other than OFFBOARD) is a take-over
+  OFFBOARD; "left" only when a heartbeat shows another mode after one has shown OFFBOARD (PX4 sends the ACK
+  just before its status, so a heartbeat right after the ACK may still show the old mode). Until a heartbeat
+  shows OFFBOARD, one showing a mode other than the one armed in (and other than OFFBOARD) is a take-over
   (the pilot, or a PX4 failsafe such as RTL): the approach ends and OFFBOARD is not requested.
 An abort goes to ABORT (climb clear, hold, hand back) once OFFBOARD was reached *or requested* (PX4 may be
 in OFFBOARD before its 1 Hz heartbeat says so); only when OFFBOARD was never requested, or was refused,
@@ -88,9 +89,9 @@ class GuidanceInputs:
     mid_reached: bool = False  # commanded and vehicle pose at the mid waypoint, within tolerance
     dock_reached: bool = False  # commanded and vehicle pose at the docked pose, within tolerance
     t_abort_top_since_ns: int | None = None  # ABORT: when the climb reached its top (None: not yet)
-    t_offboard_reached_ns: int | None = None  # when OFFBOARD was reached (a heartbeat before it says nothing)
+    offboard_acked_only: bool = False  # reached through PX4's ACK alone: no heartbeat has shown OFFBOARD yet
     arm_mode: tuple[int, int] | None = None  # (main, sub) PX4 mode the approach was armed in
-    approached: SleeveEstimate | None = None  # the sleeve being flown to (POSITION_ADJUST on), for jumps
+    approached: SleeveEstimate | None = None  # the sleeve identified when the vehicle began to fly to it
 
 
 @dataclass(frozen=True)
@@ -148,8 +149,12 @@ def target_problem(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> 
     """Why the sleeve estimate cannot be flown to now, or None.
 
     An estimate is usable when it is finite, confident, seen within ``frame_stale_s``, the camera frames are
-    fresh, and (once armed) its mid waypoint lies inside the envelope: within ``max_radius_m`` of the arming
-    position horizontally and not more than ``max_radius_m`` above it.
+    fresh, (once armed) its waypoints lie inside the envelope: the body origin (the sleeve less the docking
+    point's horizontal offset, whatever the heading) within ``max_radius_m`` of the arming position
+    horizontally, the mid waypoint not more than ``max_radius_m`` above it and the docked pose not more than
+    that below it; and (once the vehicle flies to the sleeve) it lies within ``max_target_jump_m`` and
+    ``max_target_jump_deg`` of the sleeve identified then (``approached``): another sleeve, or the estimate
+    walked away, is never followed.
     """
     if inputs.t_last_frame_ns is None:
         return "no camera frames"
@@ -237,21 +242,21 @@ def _common_exit(state: ApproachState, inputs: GuidanceInputs, now_ns: int,
     ap_fresh = _autopilot_problem(ap, now_ns, cfg) is None
     if ap_fresh and ap is not None:
         mode = ap.mode_name or str(ap.main_mode)
-        t_reached = inputs.t_offboard_reached_ns
-        if inputs.offboard_reached and not ap.offboard and (t_reached is None or ap.t_ns > t_reached):
+        seen = inputs.offboard_reached and not inputs.offboard_acked_only  # a heartbeat showed OFFBOARD
+        if seen and not ap.offboard:
             return Transition(ApproachState.IDLE, f"autopilot left OFFBOARD (now {mode}): approach ended, "
                                                   "re-arm to start again")
         if not ap.armed:
             return Transition(ApproachState.IDLE, "vehicle disarmed: approach ended")
-        if not inputs.offboard_reached and not ap.offboard:
+        if not seen and not ap.offboard:
             now_mode = (ap.main_mode, ap.sub_mode)
             taken = now_mode != inputs.arm_mode if inputs.arm_mode is not None else now_mode not in ARMABLE_MODES
             if taken:
                 return Transition(ApproachState.IDLE, f"autopilot switched to {mode} before OFFBOARD: "
                                                       "approach ended")
-    if not inputs.offboard_reached:
-        if inputs.offboard_denied:
-            return Transition(ApproachState.IDLE, "autopilot denied OFFBOARD: approach ended")
+    if not inputs.offboard_reached and inputs.offboard_denied:
+        return Transition(ApproachState.IDLE, "autopilot denied OFFBOARD: approach ended")
+    if not (inputs.offboard_reached and not inputs.offboard_acked_only):  # no heartbeat has shown OFFBOARD
         if (inputs.t_offboard_requested_ns is not None
                 and _age_s(now_ns, inputs.t_offboard_requested_ns) > cfg.offboard_accept_timeout_s):
             return Transition(ApproachState.IDLE, f"autopilot did not enter OFFBOARD within "
