@@ -256,11 +256,11 @@ def _common_exit(state: ApproachState, inputs: GuidanceInputs, now_ns: int,
                                                       "approach ended")
     if not inputs.offboard_reached and inputs.offboard_denied:
         return Transition(ApproachState.IDLE, "autopilot denied OFFBOARD: approach ended")
-    if not (inputs.offboard_reached and not inputs.offboard_acked_only):  # no heartbeat has shown OFFBOARD
-        if (inputs.t_offboard_requested_ns is not None
-                and _age_s(now_ns, inputs.t_offboard_requested_ns) > cfg.offboard_accept_timeout_s):
-            return Transition(ApproachState.IDLE, f"autopilot did not enter OFFBOARD within "
-                                                  f"{cfg.offboard_accept_timeout_s:g} s: approach ended")
+    seen = inputs.offboard_reached and not inputs.offboard_acked_only  # a heartbeat has shown OFFBOARD
+    if (not seen and inputs.t_offboard_requested_ns is not None
+            and _age_s(now_ns, inputs.t_offboard_requested_ns) > cfg.offboard_accept_timeout_s):
+        return Transition(ApproachState.IDLE, f"autopilot did not enter OFFBOARD within "
+                                              f"{cfg.offboard_accept_timeout_s:g} s: approach ended")
     if state is ApproachState.ABORT:
         return None  # an abort in progress carries on through operator aborts and link trouble
     if inputs.command is OperatorCommand.ABORT:
