@@ -140,6 +140,13 @@ class OrientedBox:
         ctr = np.array([self.cx_px, self.cy_px])
         return np.stack([ctr - ux - uy, ctr + ux - uy, ctr + ux + uy, ctr - ux + uy])
 
+    def touches_border(self, width_px: int, height_px: int, margin_px: float = 2.0) -> bool:
+        """Whether the box reaches within ``margin_px`` of the image edge (or beyond: cut by the frame)."""
+        corners = self.corners_px()
+        lo, hi = corners.min(0), corners.max(0)
+        return bool(not np.isfinite(corners).all() or lo[0] < margin_px or lo[1] < margin_px
+                    or hi[0] > width_px - margin_px or hi[1] > height_px - margin_px)
+
     def axis_endpoints_px(self) -> tuple[tuple[float, float], tuple[float, float]]:
         c, s = math.cos(self.angle_rad), math.sin(self.angle_rad)
         hl = self.length_px / 2.0

@@ -157,3 +157,34 @@ def test_observe_on_a_rendered_frame_recovers_the_sleeve_in_ned() -> None:
     z_true = float((R_ned_cam.T @ (np.asarray(p_sleeve) - o))[2])
     assert obs.distance_m == pytest.approx(z_true, abs=0.02)
     assert obs.t_ns == 5 and obs.box_coarse == coarse
+
+
+def _depth_scene(cx: float, cy: float, length_px: float = 180.0, width_px: float = 18.0,
+                 w: int = 848, h: int = 480, z_m: float = 2.0) -> np.ndarray:
+    """Ground at 8 m, a vertical (image y) sleeve and its conductor at ``z_m``."""
+    d = np.full((h, w), 8.0, np.float32)
+    yy, xx = np.mgrid[0:h, 0:w]
+    d[(np.abs(yy - cy) <= length_px / 2) & (np.abs(xx - cx) <= width_px / 2)] = z_m
+    d[np.abs(xx - cx) <= 3] = z_m  # the conductor along the sleeve axis
+    return d
+
+
+def test_a_sleeve_cut_by_the_image_edge_gives_no_observation() -> None:
+    """Its centre and length would be those of the visible part (0.16-0.27 m off at 2 m before this check)."""
+    from companion.domain import RGBDFrame
+
+    intr = CameraIntrinsics.from_hfov(848, 480, 87.0)
+    state = VehicleState(0, (0.0, 0.0, -10.0))
+    cfg = Config()
+
+    def obs(depth: np.ndarray, box: OrientedBox):  # type: ignore[no-untyped-def]
+        return observe(RGBDFrame(np.zeros((480, 848, 3), np.uint8), depth, intr, 0, 0), box, state, cfg)
+
+    inside = obs(_depth_scene(424, 300), OrientedBox(424, 300, 180, 18, math.pi / 2, 0.9))
+    assert inside is not None and inside.refined
+    cut = _depth_scene(424, 520)  # the sleeve's centre 40 px below the image
+    assert obs(cut, OrientedBox(424, 520, 180, 18, math.pi / 2, 0.9)) is None  # the detector's centre outside
+    assert obs(cut, OrientedBox(424, 455, 90, 18, math.pi / 2, 0.9)) is None  # a box of the visible part
+    coarse = OrientedBox(424, 420, 80, 18, math.pi / 2, 0.9)  # inside the image, refined to the edge
+    assert not coarse.touches_border(848, 480)
+    assert obs(cut, coarse) is None

@@ -299,9 +299,7 @@ def synthetic_held_out(n: int = HELD_OUT_N, seed: int = HELD_OUT_SEED) -> list[E
 
 def touches_border(box: OrientedBox, width_px: int, height_px: int, margin_px: float = 2.0) -> bool:
     """Whether a box reaches within ``margin_px`` of the image edge (a sleeve cut by the frame)."""
-    corners = box.corners_px()
-    lo, hi = corners.min(0), corners.max(0)
-    return bool(lo[0] < margin_px or lo[1] < margin_px or hi[0] > width_px - margin_px or hi[1] > height_px - margin_px)
+    return box.touches_border(width_px, height_px, margin_px)
 
 
 def evaluate_detector(

@@ -91,13 +91,22 @@ def axis_yaw_ned(intrinsics: CameraIntrinsics, box: OrientedBox, centre_cam_m: F
     return yaw, float(np.linalg.norm(e))
 
 
+BORDER_MARGIN_PX = 2.0  # a box this close to the image edge is taken as cut by it
+
+
 def observe(frame: RGBDFrame, box: OrientedBox, vehicle_state: VehicleState, cfg: Config
             ) -> SleeveObservation | None:
-    """One frame's sleeve observation in local NED from a coarse detector box; None when there is no usable
-    depth at the sleeve or its measured size is implausible (outside half / 1.5x the configured ranges)."""
+    """One frame's sleeve observation in local NED from a coarse detector box; None when the sleeve is cut by
+    the image edge (the detector's or the refined box within ``BORDER_MARGIN_PX`` of it: its centre and
+    length would be those of the visible part), when there is no usable depth at the sleeve, or when its
+    measured size is implausible (outside half / 1.5x the configured ranges)."""
     loc = cfg.localization
     intr = frame.intrinsics
+    if box.touches_border(intr.width_px, intr.height_px, BORDER_MARGIN_PX):
+        return None
     ref = refine_box(frame.depth_m, box, loc)
+    if ref.box.touches_border(intr.width_px, intr.height_px, BORDER_MARGIN_PX):
+        return None
     dist = sleeve_distance(frame.depth_m, ref.box, intr, loc)
     if dist is None:
         return None
