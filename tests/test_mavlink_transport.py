@@ -393,3 +393,22 @@ async def test_a_serial_device_that_goes_away_is_reopened_when_it_comes_back(
         warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
         assert len(warnings) == 1 and "device lost" in warnings[0]
         assert any("reopened after" in r.getMessage() for r in caplog.records)
+
+
+def test_a_flood_of_start_markers_costs_a_bounded_number_of_decode_tries() -> None:
+    """Hostile bytes on a reachable port must not hold the event loop: each read or datagram tries at most
+    MAX_FAILED_CANDIDATES candidates that are not frames (counted in bad/unknown_frames), the rest is garbage;
+    and the next good frame still decodes."""
+    from companion.mavlink.codec import MAX_FAILED_CANDIDATES
+
+    good = Codec(1, 1).heartbeat(2, 12, 0, 0, 4)
+    for marker in (b"\xfd", b"\xfe"):
+        codec = Codec(1, 191)
+        assert codec.decode(marker * 65507) == []
+        tried = codec.stats.bad_frames + codec.stats.unknown_frames
+        assert tried <= MAX_FAILED_CANDIDATES + 1
+        assert len(codec.decode(good)) == 1
+        dec = StreamDecoder(Codec(1, 191))
+        assert dec.feed(marker * 16384, ("peer", 1)) == []
+        assert dec.codec.stats.bad_frames + dec.codec.stats.unknown_frames <= MAX_FAILED_CANDIDATES + 1
+        assert len(dec.feed(good, ("peer", 1))) == 1

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
 
-__all__ = ["Codec", "CodecStats", "DecodedFrame", "iter_frame_spans"]
+__all__ = ["MAX_FAILED_CANDIDATES", "Codec", "CodecStats", "DecodedFrame", "iter_frame_spans"]
 
 MSG_ID_COMMAND_LONG = 76
 MSG_ID_COMMAND_INT = 75
@@ -33,6 +33,8 @@ _MARKER_V1, _MARKER_V2 = 0xFE, 0xFD
 _HEADER_V1, _HEADER_V2, _CRC_LEN, _SIG_LEN = 6, 10, 2, 13
 
 _dialect: ModuleType | None = None
+# Candidates that turn out not to be frames, tried per datagram or stream read before the rest is dropped.
+MAX_FAILED_CANDIDATES = 32
 
 
 def dialect() -> ModuleType:
@@ -201,58 +203,71 @@ class Codec:
 
     # ------------------------------------------------------------------------------------------ decoding
 
+    def try_frame(self, frame: bytes | bytearray) -> tuple[DecodedFrame | None, bool]:
+        """Decode one candidate: exactly the bytes of ``frame``, starting at its marker. Counts the outcome.
+
+        Returns (the frame or None, whether to skip the candidate whole): True for a decoded frame and for a
+        frame refused for its signature (a whole frame, as a datagram's would be); False to resynchronise one
+        byte after the marker (CRC, header or payload errors, message ids not in the dialect: nothing proves
+        such bytes were a frame, and a real one may start inside them).
+        """
+        buf = bytearray(frame)
+        forged = self._forged(buf)
+        if forged and len(buf) >= 10 and (buf[7] | buf[8] << 8 | buf[9] << 16) in self._require_signed:
+            # refused here, before pymavlink: its check records the sender's signing timestamp before it
+            # verifies the signature, so one forged frame with a future timestamp would make the real ground
+            # station's signed commands look like replays
+            self.stats.rejected_signature += 1
+            return None, True
+        streams = dict(self._mav.signing.stream_timestamps) if forged else None
+        try:
+            msg = self._decode_frame(buf, streams)
+        except self._d.MAVError as err:
+            if "signature" in str(getattr(err, "message", err)):
+                self.stats.rejected_signature += 1
+                return None, True
+            self.stats.bad_frames += 1
+            return None, False
+        except Exception:  # pymavlink raises plain errors on some malformed payloads
+            self.stats.bad_frames += 1
+            return None, False
+        if msg_unknown(msg):
+            self.stats.unknown_frames += 1
+            return None, False
+        self.stats.frames += 1
+        hdr = msg.get_header()
+        return DecodedFrame(msg, bytes(buf), hdr.srcSystem, hdr.srcComponent, hdr.msgId,
+                            bool(getattr(msg, "_signed", False))), True
+
     def decode(self, data: bytes | bytearray) -> list[DecodedFrame]:
-        """Every valid frame in one datagram; garbage, truncated and refused frames are counted, skipped."""
+        """Every valid frame in one datagram; garbage, truncated and refused frames are counted, skipped.
+
+        At most ``MAX_FAILED_CANDIDATES`` candidates that are not frames are tried per datagram; the rest of a
+        datagram that has more (a flood of start markers) is counted as garbage, so that hostile bytes cannot
+        hold the event loop (each try costs pymavlink microseconds).
+        """
         out: list[DecodedFrame] = []
-        mav_error = self._d.MAVError
         gen = iter_frame_spans(data)
         last_end = 0
+        failed = 0
         try:
             off, length = next(gen)
             while True:
                 if off > last_end:
                     self.stats.garbage_bytes += off - last_end
-                frame = bytearray(data[off:off + length])
-                skip = 1
-                forged = self._forged(frame)
-                if forged and (frame[7] | frame[8] << 8 | frame[9] << 16) in self._require_signed:
-                    # refused here, before pymavlink: its check records the sender's signing timestamp
-                    # before it verifies the signature, so one forged frame with a future timestamp would
-                    # make the real ground station's signed commands look like replays. Skipped whole, as
-                    # pymavlink's own signature failures are below.
-                    self.stats.rejected_signature += 1
-                    last_end = off + length
-                    off, length = gen.send(length)
-                    continue
-                streams = dict(self._mav.signing.stream_timestamps) if forged else None
-                try:
-                    msg = self._decode_frame(frame, streams)
-                except mav_error as err:
-                    if "signature" in str(getattr(err, "message", err)):
-                        self.stats.rejected_signature += 1
-                        skip = length
-                    else:
-                        self.stats.bad_frames += 1
-                except Exception:  # pymavlink raises plain errors on some malformed payloads
-                    self.stats.bad_frames += 1
-                else:
-                    if msg_unknown(msg):
-                        # not in the dialect: no CRC_EXTRA, so nothing proves this is a frame; skip it and
-                        # resynchronise inside it (a real frame may hide behind a stray marker)
-                        self.stats.unknown_frames += 1
-                        last_end = max(last_end, off + 1)
-                        off, length = gen.send(1)
-                        continue
-                    skip = length
-                    self.stats.frames += 1
-                    hdr = msg.get_header()
-                    out.append(DecodedFrame(msg, bytes(frame), hdr.srcSystem, hdr.srcComponent, hdr.msgId,
-                                            bool(getattr(msg, "_signed", False))))
-                last_end = off + skip if skip > 1 else max(last_end, off + 1)
+                f, whole = self.try_frame(data[off:off + length])
+                if f is not None:
+                    out.append(f)
+                elif not whole:
+                    failed += 1
+                    if failed > MAX_FAILED_CANDIDATES:
+                        last_end = max(last_end, off)
+                        break
+                skip = length if whole else 1
+                last_end = off + skip if whole else max(last_end, off + 1)
                 off, length = gen.send(skip)
         except StopIteration:
             pass
         if len(data) > last_end:
             self.stats.garbage_bytes += len(data) - last_end
         return out
-
