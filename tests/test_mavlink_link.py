@@ -169,7 +169,7 @@ def raw_sender(port: int, system_id: int = 255, component_id: int = 190, key: by
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.connect(("127.0.0.1", port))
     s.settimeout(0.5)
-    return s, Codec(system_id, component_id, signing_key=key, signing_timestamp=ts)
+    return s, Codec(system_id, component_id, signing_key=key, signing_timestamp=ts, signing_clock=False)
 
 
 def recv_acks(s: socket.socket, codec: Codec, timeout_s: float = 0.3) -> list[int]:

@@ -41,3 +41,35 @@ def test_forged_telemetry_in_the_future_does_not_block_later_signed_commands():
     daemon.decode(forger.statustext(6, "forged"))
     got = daemon.decode(gcs.command_long(1, 191, int(MavCmd.USER_1), 0, (1.0,)))
     assert [f.msg.get_type() for f in got] == ["COMMAND_LONG"]
+
+
+def test_a_signed_command_seen_on_one_port_is_a_replay_on_the_other() -> None:
+    """The daemon's two ports (autopilot and ground station) share one replay table (``MavLink.start``)."""
+    from companion.mavlink.signing import signing_timestamp_now
+
+    key = bytes(range(32))
+    table: dict[tuple[int, int, int], int] = {}
+    main = Codec(1, 191, signing_key=key, signing_timestamp=signing_timestamp_now(), link_id=0,
+                 signing_streams=table)
+    gcs_port = Codec(1, 191, signing_key=key, signing_timestamp=signing_timestamp_now(), link_id=1,
+                     signing_streams=table)
+    gcs = Codec(255, 190, signing_key=key, signing_timestamp=signing_timestamp_now())
+    arm = gcs.command_long(1, 191, 31010, 0, (1.0,))
+    assert [f.msg.param1 for f in gcs_port.decode(arm)] == [1.0]
+    assert gcs_port.decode(arm) == [] and main.decode(arm) == []
+    assert main.stats.rejected_signature == 1
+
+
+def test_our_signing_timestamp_follows_the_clock_so_an_old_capture_is_no_new_stream() -> None:
+    """pymavlink accepts a new signed stream up to one minute behind *our* timestamp; if that only counted
+    our frames since start-up, a capture from hours ago would pass on a fresh port."""
+    from companion.mavlink.signing import signing_timestamp_now
+
+    key = bytes(range(32))
+    hours_ago = signing_timestamp_now() - 100_000 * 3600 * 3
+    ours = Codec(1, 191, signing_key=key, signing_timestamp=hours_ago)  # started three hours ago
+    for _ in range(10):
+        ours.heartbeat(18, 8, 0, 0, 3)
+    capture = Codec(255, 190, signing_key=key, signing_timestamp=hours_ago + 100_000 * 60,
+                    signing_clock=False).command_long(1, 191, 31010, 0, (1.0,))
+    assert ours.decode(capture) == [] and ours.stats.rejected_signature == 1

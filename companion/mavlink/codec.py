@@ -25,6 +25,8 @@ from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
 
+from companion.mavlink.signing import signing_timestamp_now
+
 __all__ = ["MAX_FAILED_CANDIDATES", "Codec", "CodecStats", "DecodedFrame", "iter_frame_spans"]
 
 MSG_ID_COMMAND_LONG = 76
@@ -109,7 +111,13 @@ class Codec:
     def __init__(self, system_id: int, component_id: int, *, signing_key: bytes | None = None,
                  signing_timestamp: int = 0, link_id: int = 0,
                  require_signed: frozenset[int] = frozenset({MSG_ID_COMMAND_LONG, MSG_ID_COMMAND_INT}),
+                 signing_streams: dict[tuple[int, int, int], int] | None = None, signing_clock: bool = True,
                  ) -> None:
+        """``signing_streams``: the replay table (last timestamp per (link id, system, component) of each
+        signed sender), shared by the codecs of one identity's ports so that a signed frame seen on one port
+        is a replay on the other too. With ``signing_clock`` our own signing timestamp follows the wall clock
+        (MAVLink signing: 10 us units since 2015), so that pymavlink's one-minute window for a new stream means
+        one minute; without it, it only counts frames from ``signing_timestamp`` (a test's stale sender)."""
         d = dialect()
         self._d = d
         self._mav = d.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
@@ -118,6 +126,7 @@ class Codec:
         self.component_id = component_id
         self.stats = CodecStats()
         self._require_signed = require_signed
+        self._signing_clock = signing_clock
         if signing_key is not None:
             if len(signing_key) != 32:
                 raise ValueError("signing key must be 32 bytes")
@@ -127,6 +136,8 @@ class Codec:
             s.link_id = link_id
             s.timestamp = signing_timestamp
             s.allow_unsigned_callback = self._allow_unsigned
+            if signing_streams is not None:
+                s.stream_timestamps = signing_streams
 
     @property
     def signing(self) -> bool:
@@ -155,7 +166,13 @@ class Codec:
 
     # ------------------------------------------------------------------------------------------ encoding
 
+    def _follow_the_clock(self) -> None:
+        s = self._mav.signing
+        if s.secret_key is not None and self._signing_clock:
+            s.timestamp = max(s.timestamp, signing_timestamp_now())
+
     def _pack(self, msg: Any) -> bytes:
+        self._follow_the_clock()
         buf = bytes(msg.pack(self._mav))
         self._mav.seq = (self._mav.seq + 1) % 256
         return buf
@@ -220,6 +237,7 @@ class Codec:
             self.stats.rejected_signature += 1
             return None, True
         streams = dict(self._mav.signing.stream_timestamps) if forged else None
+        self._follow_the_clock()
         try:
             msg = self._decode_frame(buf, streams)
         except self._d.MAVError as err:

@@ -190,10 +190,12 @@ class MavLink:
         if self._ports:
             return
         urls = [("main", self._main_url)] + ([("gcs", self._gcs_url)] if self._gcs_url else [])
+        replay_table: dict[tuple[int, int, int], int] = {}  # one for both ports: a replay on the other is one too
         try:
             for link_id, (role, url) in enumerate(urls):
                 codec = Codec(self.config.system_id, self.config.component_id, signing_key=self._key,
-                              signing_timestamp=signing_timestamp_now(), link_id=link_id)
+                              signing_timestamp=signing_timestamp_now(), link_id=link_id,
+                              signing_streams=replay_table)
                 port = _Port(role, url, codec, self)
                 await port.transport.open()
                 self._ports.append(port)
