@@ -144,7 +144,7 @@ class MavlinkConfig:
     component_id: int = _f(191, 1, 255)
     autopilot_system_id: int = _f(1, 1, 255)
     autopilot_component_id: int = _f(1, 0, 255)
-    gcs_system_ids: tuple[int, ...] = _f((255,), doc="ground stations allowed to arm the approach")
+    gcs_system_ids: tuple[int, ...] = _f((255,), doc="ground stations allowed to arm and abort the approach")
     signing_key_file: str | None = _f(None, doc="32-byte MAVLink 2 signing key (file mode 0600)")
     heartbeat_timeout_s: float = _f(1.5, 0.2, 60.0)
     baud: int = _f(921600, 1200, 12000000)

@@ -143,12 +143,15 @@ async def test_denied_arm_carries_the_reason_in_a_statustext() -> None:
 
 
 @run_async
-async def test_arm_from_a_system_not_in_gcs_system_ids_is_denied() -> None:
+async def test_arm_or_abort_from_a_system_not_in_gcs_system_ids_is_denied() -> None:
     async with MavLink(MavlinkConfig(url="udpin:127.0.0.1:0", gcs_system_ids=(250,))) as link:
         link.set_command_handler(accept_all)
         async with GcsClient(f"udpout:127.0.0.1:{link.local_port()}", system_id=255) as gcs:
             out = await gcs.send_approach(True, timeout_s=0.5, retries=0)
             assert out.result == MavResult.DENIED
+            out = await gcs.send_approach(False, timeout_s=0.5, retries=0)
+            assert out.result == MavResult.DENIED and out.reason is not None and "may not abort" in out.reason
+            assert link.commands.get_nowait() is None
         async with GcsClient(f"udpout:127.0.0.1:{link.local_port()}", system_id=250) as gcs:
             out = await gcs.send_approach(True, timeout_s=0.5, retries=0)
             assert out.result == MavResult.ACCEPTED

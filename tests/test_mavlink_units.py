@@ -162,6 +162,16 @@ def test_retry_cache_answers_retries_and_duplicates_but_not_new_commands() -> No
     assert c.lookup(key, p, 5, 9_000_000_000) is None  # too late
 
 
+def test_a_late_arm_retry_after_an_abort_is_still_a_repeat_of_the_arm() -> None:
+    c = RetryCache(retry_window_s=3.0, duplicate_window_s=0.5)
+    key = (255, 190, 31010)
+    arm, abort = (1.0, 0, 0, 0, 0, 0, 0), (0.0, 0, 0, 0, 0, 0, 0)
+    c.remember(key, arm, 0, 0, CommandDecision(0))
+    c.remember(key, abort, 0, 200_000_000, CommandDecision(0))
+    assert c.lookup(key, arm, 1, 400_000_000) == CommandDecision(0)  # answered again, not acted on
+    assert c.lookup(key, abort, 0, 300_000_000) == CommandDecision(0)
+
+
 # ------------------------------------------------------------------------------------------------ history
 
 

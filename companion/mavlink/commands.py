@@ -37,7 +37,10 @@ _Entry = tuple[tuple[float, ...], int, int, CommandDecision]  # params, confirma
 
 
 class RetryCache:
-    """Remembers the latest decision per (sender, command) so that repeats of it are answered identically.
+    """Remembers the latest decision per (sender, command, parameters) so that repeats are answered identically.
+
+    Keyed with the parameters: a late retry of an arm that arrives after an abort (the abort sent between the
+    arm and its retry) is still the arm's repeat, answered and not acted on again, instead of re-arming.
 
     A repeat is the same sender, command and parameters, and either a higher ``confirmation`` within
     ``retry_window_s`` of the previous copy (a protocol retry), or the same ``confirmation`` within
@@ -50,28 +53,31 @@ class RetryCache:
         self._retry_ns = int(retry_window_s * 1e9)
         self._dup_ns = int(duplicate_window_s * 1e9)
         self._max = max_entries
-        self._entries: OrderedDict[CommandKey, _Entry] = OrderedDict()
+        self._entries: OrderedDict[tuple[CommandKey, tuple[float, ...]], _Entry] = OrderedDict()
+
+    @staticmethod
+    def _k(key: CommandKey, params: tuple[float, ...]) -> tuple[CommandKey, tuple[float, ...]]:
+        return key, params
 
     def lookup(self, key: CommandKey, params: tuple[float, ...], confirmation: int,
                now_ns: int) -> CommandDecision | None:
         """The earlier decision if this is a repeat of the remembered command, else None."""
-        entry = self._entries.get(key)
+        entry = self._entries.get(self._k(key, params))
         if entry is None:
             return None
-        old_params, conf, t_ns, decision = entry
-        if old_params != params:
-            return None
+        _params, conf, t_ns, decision = entry
         age_ns = now_ns - t_ns
         retry = confirmation > conf and age_ns <= self._retry_ns
         duplicate = confirmation == conf and age_ns <= self._dup_ns
         if not (retry or duplicate):
             return None
-        self._entries[key] = (params, max(conf, confirmation), now_ns, decision)
+        self._entries[self._k(key, params)] = (params, max(conf, confirmation), now_ns, decision)
         return decision
 
     def remember(self, key: CommandKey, params: tuple[float, ...], confirmation: int, now_ns: int,
                  decision: CommandDecision) -> None:
-        self._entries[key] = (params, confirmation, now_ns, decision)
-        self._entries.move_to_end(key)
+        k = self._k(key, params)
+        self._entries[k] = (params, confirmation, now_ns, decision)
+        self._entries.move_to_end(k)
         while len(self._entries) > self._max:
             self._entries.popitem(last=False)

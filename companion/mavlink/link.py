@@ -476,8 +476,8 @@ class MavLink:
         if p1 not in (0.0, 1.0):
             return CommandDecision(int(MavResult.DENIED), f"param1 must be 1 (arm) or 0 (abort), got {p1:g}")
         arm = p1 == 1.0
-        if arm and f.src_system not in self.config.gcs_system_ids:
-            return CommandDecision(int(MavResult.DENIED), f"system {f.src_system} may not arm")
+        if f.src_system not in self.config.gcs_system_ids:  # DESIGN.md: only the configured ground stations
+            return CommandDecision(int(MavResult.DENIED), f"system {f.src_system} may not {'arm' if arm else 'abort'}")
         cmd = ApproachCommand(arm, f.src_system, f.src_component, now_ns, f.signed_ok)
         try:
             result, reason = self._handler(cmd)
