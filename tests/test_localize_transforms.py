@@ -188,3 +188,17 @@ def test_a_sleeve_cut_by_the_image_edge_gives_no_observation() -> None:
     coarse = OrientedBox(424, 420, 80, 18, math.pi / 2, 0.9)  # inside the image, refined to the edge
     assert not coarse.touches_border(848, 480)
     assert obs(cut, coarse) is None
+
+
+def test_a_long_sleeve_fully_in_view_is_observed_even_when_the_detector_box_overshoots_the_image() -> None:
+    """A sleeve filling 438 of 480 px at docking (about 1 m long at 1 m): refinement, not the detector's box,
+    decides whether it is cut."""
+    from companion.domain import RGBDFrame
+
+    intr = CameraIntrinsics.from_hfov(848, 480, 87.0)
+    depth = _depth_scene(424, 240, length_px=438.0)
+    frame = RGBDFrame(np.zeros((480, 848, 3), np.uint8), depth, intr, 0, 0)
+    box = OrientedBox(424, 240, 438 * 1.15, 18, math.pi / 2, 0.9)
+    assert box.touches_border(848, 480)
+    o = observe(frame, box, VehicleState(0, (0.0, 0.0, -10.0)), Config())
+    assert o is not None and not o.box_fine.touches_border(848, 480)

@@ -399,16 +399,29 @@ def test_a_flood_of_start_markers_costs_a_bounded_number_of_decode_tries() -> No
     """Hostile bytes on a reachable port must not hold the event loop: each read or datagram tries at most
     MAX_FAILED_CANDIDATES candidates that are not frames (counted in bad/unknown_frames), the rest is garbage;
     and the next good frame still decodes."""
-    from companion.mavlink.codec import MAX_FAILED_CANDIDATES
+    from companion.mavlink.codec import failed_budget
 
     good = Codec(1, 1).heartbeat(2, 12, 0, 0, 4)
     for marker in (b"\xfd", b"\xfe"):
         codec = Codec(1, 191)
         assert codec.decode(marker * 65507) == []
         tried = codec.stats.bad_frames + codec.stats.unknown_frames
-        assert tried <= MAX_FAILED_CANDIDATES + 1
+        assert tried == failed_budget(65507) + 1 < 65507 // 10
+        assert codec.stats.garbage_bytes + tried == 65507
         assert len(codec.decode(good)) == 1
         dec = StreamDecoder(Codec(1, 191))
         assert dec.feed(marker * 16384, ("peer", 1)) == []
-        assert dec.codec.stats.bad_frames + dec.codec.stats.unknown_frames <= MAX_FAILED_CANDIDATES + 1
+        tried = dec.codec.stats.bad_frames + dec.codec.stats.unknown_frames
+        assert tried == failed_budget(16384) + 1 and dec.codec.stats.garbage_bytes + tried == 16384
         assert len(dec.feed(good, ("peer", 1))) == 1
+
+
+def test_frames_outside_the_dialect_between_good_ones_do_not_exhaust_the_budget() -> None:
+    """A read after a stall holds many frames; ids outside ``common`` (another dialect) fail as candidates."""
+    other = bytearray(Codec(1, 1).heartbeat(2, 12, 0, 0, 4))
+    other[7:10] = (60000).to_bytes(3, "little")  # an id that is not in the dialect (CRC irrelevant)
+    good = Codec(1, 1).heartbeat(2, 12, 0, 0, 4)
+    data = (bytes(other) * 2 + good) * 60
+    dec = StreamDecoder(Codec(1, 191))
+    assert len(dec.feed(data, ("peer", 1))) == 60
+    assert len(Codec(1, 191).decode(data)) == 60

@@ -168,8 +168,9 @@ def test_a_late_arm_retry_after_an_abort_is_still_a_repeat_of_the_arm() -> None:
     arm, abort = (1.0, 0, 0, 0, 0, 0, 0), (0.0, 0, 0, 0, 0, 0, 0)
     c.remember(key, arm, 0, 0, CommandDecision(0))
     c.remember(key, abort, 0, 200_000_000, CommandDecision(0))
-    assert c.lookup(key, arm, 1, 400_000_000) == CommandDecision(0)  # answered again, not acted on
-    assert c.lookup(key, abort, 0, 300_000_000) == CommandDecision(0)
+    late = c.lookup(key, arm, 1, 400_000_000)  # not acted on, and not told "accepted": the abort came after
+    assert late is not None and late.result == 1 and late.reason is not None and "superseded" in late.reason
+    assert c.lookup(key, abort, 0, 300_000_000) == CommandDecision(0)  # the abort's own duplicate
 
 
 # ------------------------------------------------------------------------------------------------ history

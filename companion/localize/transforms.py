@@ -97,13 +97,17 @@ BORDER_MARGIN_PX = 2.0  # a box this close to the image edge is taken as cut by 
 def observe(frame: RGBDFrame, box: OrientedBox, vehicle_state: VehicleState, cfg: Config
             ) -> SleeveObservation | None:
     """One frame's sleeve observation in local NED from a coarse detector box; None when the sleeve is cut by
-    the image edge (the detector's or the refined box within ``BORDER_MARGIN_PX`` of it: its centre and
-    length would be those of the visible part), when there is no usable depth at the sleeve, or when its
-    measured size is implausible (outside half / 1.5x the configured ranges)."""
+    the image edge (the detector's centre outside the image, or the refined box within ``BORDER_MARGIN_PX``
+    of the edge: its centre and length would be those of the visible part), when there is no usable depth at
+    the sleeve, or when its measured size is implausible (outside half / 1.5x the configured ranges).
+
+    So a sleeve must fit in the image at the docking height: along the image's short axis (the sleeve's
+    direction once docked) about ``dock_height_m * height_px / fy`` (1.1 m at 1 m for the D455 colour
+    stream at 848x480); a longer one is lost at docking and the approach aborts."""
     loc = cfg.localization
     intr = frame.intrinsics
-    if box.touches_border(intr.width_px, intr.height_px, BORDER_MARGIN_PX):
-        return None
+    if not (0.0 <= box.cx_px < intr.width_px and 0.0 <= box.cy_px < intr.height_px):
+        return None  # the detector's centre outside the image: most of the sleeve is not in view
     ref = refine_box(frame.depth_m, box, loc)
     if ref.box.touches_border(intr.width_px, intr.height_px, BORDER_MARGIN_PX):
         return None

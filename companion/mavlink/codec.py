@@ -20,6 +20,8 @@ from __future__ import annotations
 import hashlib
 import hmac
 import importlib
+import logging
+import time
 from collections.abc import Generator
 from dataclasses import dataclass
 from types import ModuleType
@@ -27,7 +29,8 @@ from typing import Any
 
 from companion.mavlink.signing import signing_timestamp_now
 
-__all__ = ["MAX_FAILED_CANDIDATES", "Codec", "CodecStats", "DecodedFrame", "iter_frame_spans"]
+__all__ = ["FAILED_BUDGET_BYTES", "MAX_FAILED_CANDIDATES", "Codec", "CodecStats", "DecodedFrame", "failed_budget",
+           "iter_frame_spans"]
 
 MSG_ID_COMMAND_LONG = 76
 MSG_ID_COMMAND_INT = 75
@@ -35,8 +38,18 @@ _MARKER_V1, _MARKER_V2 = 0xFE, 0xFD
 _HEADER_V1, _HEADER_V2, _CRC_LEN, _SIG_LEN = 6, 10, 2, 13
 
 _dialect: ModuleType | None = None
-# Candidates that turn out not to be frames, tried per datagram or stream read before the rest is dropped.
+log = logging.getLogger(__name__)
+# Candidates that turn out not to be frames (CRC/header errors, ids outside the dialect) tried per datagram
+# or stream read of n bytes before the rest is dropped: MAX_FAILED_CANDIDATES + n // FAILED_BUDGET_BYTES,
+# one per smallest possible frame (12 bytes). A read that is all frames of another dialect is still decoded
+# whole, and a flood of start markers costs what valid frames of its size would (a try costs about a decode),
+# not one try per byte.
 MAX_FAILED_CANDIDATES = 32
+FAILED_BUDGET_BYTES = 12
+
+
+def failed_budget(n_bytes: int) -> int:
+    return MAX_FAILED_CANDIDATES + n_bytes // FAILED_BUDGET_BYTES
 
 
 def dialect() -> ModuleType:
@@ -127,6 +140,7 @@ class Codec:
         self.stats = CodecStats()
         self._require_signed = require_signed
         self._signing_clock = signing_clock
+        self._last_clock_warning = -1e9
         if signing_key is not None:
             if len(signing_key) != 32:
                 raise ValueError("signing key must be 32 bytes")
@@ -160,6 +174,22 @@ class Codec:
             return False
         expected = hashlib.sha256(bytes(key) + bytes(frame[:-6])).digest()[:6]
         return not hmac.compare_digest(expected, bytes(frame[-6:]))
+
+    def _explain_refusal(self, frame: bytearray) -> None:
+        """Log (at most every 10 s) a correctly signed frame refused as too old for a new stream: pymavlink
+        accepts a new sender at most one minute behind our timestamp, so a ground station whose clock is
+        behind ours has every command dropped without an ACK."""
+        s = self._mav.signing
+        if len(frame) < 23 or frame[0] != 0xFD or not frame[2] & 0x01 or self._forged(frame):
+            return
+        ts = int.from_bytes(bytes(frame[-12:-6]), "little")
+        behind_s = (s.timestamp - ts) * 1e-5
+        now = time.monotonic()
+        if behind_s > 60.0 and now - self._last_clock_warning >= 10.0:
+            self._last_clock_warning = now
+            log.warning("mavlink: a signed frame from system %d was refused: its timestamp is %.0f s behind ours "
+                        "(check the ground station's clock; MAVLink signing allows 60 s for a new sender)",
+                        frame[5], behind_s)
 
     def _allow_unsigned(self, _mav: Any, msg_id: int) -> bool:
         return msg_id not in self._require_signed
@@ -243,6 +273,7 @@ class Codec:
         except self._d.MAVError as err:
             if "signature" in str(getattr(err, "message", err)):
                 self.stats.rejected_signature += 1
+                self._explain_refusal(buf)
                 return None, True
             self.stats.bad_frames += 1
             return None, False
@@ -260,14 +291,15 @@ class Codec:
     def decode(self, data: bytes | bytearray) -> list[DecodedFrame]:
         """Every valid frame in one datagram; garbage, truncated and refused frames are counted, skipped.
 
-        At most ``MAX_FAILED_CANDIDATES`` candidates that are not frames are tried per datagram; the rest of a
-        datagram that has more (a flood of start markers) is counted as garbage, so that hostile bytes cannot
-        hold the event loop (each try costs pymavlink microseconds).
+        At most ``failed_budget(len(data))`` candidates that are not frames are tried per datagram; the rest of
+        a datagram that has more (a flood of start markers) is counted as garbage, so that garbage costs no more
+        than valid traffic of the same size (a flood of either still costs what its bytes cost).
         """
         out: list[DecodedFrame] = []
         gen = iter_frame_spans(data)
         last_end = 0
         failed = 0
+        budget = failed_budget(len(data))
         try:
             off, length = next(gen)
             while True:
@@ -278,8 +310,8 @@ class Codec:
                     out.append(f)
                 elif not whole:
                     failed += 1
-                    if failed > MAX_FAILED_CANDIDATES:
-                        last_end = max(last_end, off)
+                    if failed > budget:
+                        last_end = max(last_end, off + 1)  # this marker counted as a bad frame already
                         break
                 skip = length if whole else 1
                 last_end = off + skip if whole else max(last_end, off + 1)

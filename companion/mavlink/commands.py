@@ -10,7 +10,9 @@ from __future__ import annotations
 from collections import OrderedDict
 from dataclasses import dataclass
 
-__all__ = ["ApproachCommand", "CommandDecision", "CommandKey", "RetryCache"]
+from companion.mavlink.px4 import MavResult
+
+__all__ = ["SUPERSEDED", "ApproachCommand", "CommandDecision", "CommandKey", "RetryCache"]
 
 # (source system, source component, command)
 CommandKey = tuple[int, int, int]
@@ -33,6 +35,9 @@ class CommandDecision:
     reason: str | None = None
 
 
+SUPERSEDED = CommandDecision(int(MavResult.TEMPORARILY_REJECTED),
+                             "superseded by a later command from this station: send it again")
+
 _Entry = tuple[tuple[float, ...], int, int, CommandDecision]  # params, confirmation, t_ns, decision
 
 
@@ -40,7 +45,10 @@ class RetryCache:
     """Remembers the latest decision per (sender, command, parameters) so that repeats are answered identically.
 
     Keyed with the parameters: a late retry of an arm that arrives after an abort (the abort sent between the
-    arm and its retry) is still the arm's repeat, answered and not acted on again, instead of re-arming.
+    arm and its retry) is still the arm's repeat and is not acted on again, instead of re-arming; since the
+    abort superseded it, it is answered TEMPORARILY_REJECTED ("superseded ..."), not with the arm's old
+    ACCEPTED: the protocol cannot tell it from a new arm whose first copy was lost, and the station must not
+    be told the approach is armed when it is not.
 
     A repeat is the same sender, command and parameters, and either a higher ``confirmation`` within
     ``retry_window_s`` of the previous copy (a protocol retry), or the same ``confirmation`` within
@@ -54,6 +62,7 @@ class RetryCache:
         self._dup_ns = int(duplicate_window_s * 1e9)
         self._max = max_entries
         self._entries: OrderedDict[tuple[CommandKey, tuple[float, ...]], _Entry] = OrderedDict()
+        self._latest: OrderedDict[CommandKey, tuple[float, ...]] = OrderedDict()  # last decided params per key
 
     @staticmethod
     def _k(key: CommandKey, params: tuple[float, ...]) -> tuple[CommandKey, tuple[float, ...]]:
@@ -72,6 +81,8 @@ class RetryCache:
         if not (retry or duplicate):
             return None
         self._entries[self._k(key, params)] = (params, max(conf, confirmation), now_ns, decision)
+        if self._latest.get(key, params) != params:
+            return SUPERSEDED
         return decision
 
     def remember(self, key: CommandKey, params: tuple[float, ...], confirmation: int, now_ns: int,
@@ -79,5 +90,9 @@ class RetryCache:
         k = self._k(key, params)
         self._entries[k] = (params, confirmation, now_ns, decision)
         self._entries.move_to_end(k)
+        self._latest[key] = params
+        self._latest.move_to_end(key)
         while len(self._entries) > self._max:
             self._entries.popitem(last=False)
+        while len(self._latest) > self._max:
+            self._latest.popitem(last=False)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 from collections import OrderedDict
 
-from companion.mavlink.codec import MAX_FAILED_CANDIDATES, Codec, DecodedFrame
+from companion.mavlink.codec import Codec, DecodedFrame, failed_budget
 from companion.mavlink.urls import MAX_PEERS, Addr
 
 __all__ = ["StreamDecoder"]
@@ -35,8 +35,8 @@ class StreamDecoder:
     dropped. So frames split across reads at any byte are decoded once (a signed frame decoded twice would be
     refused as a replay), garbage or a stray marker cannot hide the frames after it, each marker is tried at
     most once (linear in the bytes), and the codec's counters mean what they mean for datagrams. At most
-    ``MAX_FAILED_CANDIDATES`` failed candidates are tried per read; the rest of such a read (a flood of start
-    markers) is dropped as garbage.
+    ``failed_budget(n)`` failed candidates are tried per read of n bytes; the rest of such a read (a flood of
+    start markers) is dropped as garbage.
     """
 
     def __init__(self, codec: Codec, max_streams: int = MAX_PEERS) -> None:
@@ -58,6 +58,7 @@ class StreamDecoder:
         out: list[DecodedFrame] = []
         pos = 0
         failed = 0
+        budget = failed_budget(len(buf))
         while True:
             m = _MARKER.search(buf, pos)
             if m is None:
@@ -75,8 +76,8 @@ class StreamDecoder:
                 out.append(f)
             elif not whole:
                 failed += 1
-                if failed > MAX_FAILED_CANDIDATES:
-                    stats.garbage_bytes += len(buf) - i
+                if failed > budget:
+                    stats.garbage_bytes += len(buf) - i - 1  # this marker counted as a bad frame already
                     pos = len(buf)
                     break
             pos = i + (length if whole else 1)
