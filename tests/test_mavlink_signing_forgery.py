@@ -60,7 +60,7 @@ def test_a_signed_command_seen_on_one_port_is_a_replay_on_the_other() -> None:
     assert main.stats.rejected_signature == 1
 
 
-def test_our_signing_timestamp_follows_the_clock_so_an_old_capture_is_no_new_stream() -> None:
+def test_our_signing_timestamp_follows_the_clock_so_an_old_capture_is_no_new_stream(caplog) -> None:  # type: ignore[no-untyped-def]
     """pymavlink accepts a new signed stream up to one minute behind *our* timestamp; if that only counted
     our frames since start-up, a capture from hours ago would pass on a fresh port."""
     from companion.mavlink.signing import signing_timestamp_now
@@ -72,4 +72,6 @@ def test_our_signing_timestamp_follows_the_clock_so_an_old_capture_is_no_new_str
         ours.heartbeat(18, 8, 0, 0, 3)
     capture = Codec(255, 190, signing_key=key, signing_timestamp=hours_ago + 100_000 * 60,
                     signing_clock=False).command_long(1, 191, 31010, 0, (1.0,))
-    assert ours.decode(capture) == [] and ours.stats.rejected_signature == 1
+    with caplog.at_level("WARNING", logger="companion.mavlink.codec"):
+        assert ours.decode(capture) == [] and ours.stats.rejected_signature == 1
+    assert "behind ours" in caplog.text and "ground station's clock" in caplog.text
