@@ -299,6 +299,13 @@ def _cross_check(cfg: Config, where: str) -> None:
     R = np.asarray(cfg.camera.R_body_cam, dtype=np.float64)
     if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0.99:
         raise ConfigError(f"{where}: camera.R_body_cam: expected a 3x3 rotation matrix (orthonormal, det +1)")
+    if cfg.camera.intrinsics is not None:
+        fx, fy, cx, cy = cfg.camera.intrinsics
+        if not (all(math.isfinite(v) for v in (fx, fy, cx, cy)) and fx > 0 and fy > 0
+                and 0 <= cx <= cfg.camera.width_px and 0 <= cy <= cfg.camera.height_px):
+            raise ConfigError(f"{where}: camera.intrinsics: expected [fx, fy, cx, cy] with positive focal lengths "
+                              f"and the principal point inside the {cfg.camera.width_px}x{cfg.camera.height_px} "
+                              f"image, got {list(cfg.camera.intrinsics)}")
     if cfg.camera.source in ("bag", "mcap") and not cfg.camera.path:
         raise ConfigError(f"{where}: camera.path: required when camera.source is {cfg.camera.source}")
     g = cfg.guidance
@@ -312,9 +319,18 @@ def _cross_check(cfg: Config, where: str) -> None:
         raise ConfigError(f"{where}: guidance.offboard_accept_timeout_s: expected more than "
                           f"mavlink.heartbeat_timeout_s ({cfg.mavlink.heartbeat_timeout_s:g}), "
                           f"got {g.offboard_accept_timeout_s:g}")
-    lo, hi = cfg.localization.expected_length_m
-    if not 0 < lo < hi:
-        raise ConfigError(f"{where}: localization.expected_length_m: expected 0 < min < max, got {lo}, {hi}")
+    for key in ("expected_length_m", "expected_diameter_m"):
+        lo, hi = getattr(cfg.localization, key)
+        if not 0 < lo < hi:
+            raise ConfigError(f"{where}: localization.{key}: expected 0 < min < max, got {lo}, {hi}")
+    loc = cfg.localization
+    if not loc.min_depth_m < loc.max_depth_m:
+        raise ConfigError(f"{where}: localization.min_depth_m: expected less than max_depth_m "
+                          f"({loc.max_depth_m:g}), got {loc.min_depth_m:g}")
+    ids = cfg.mavlink.gcs_system_ids
+    if not ids or not all(1 <= i <= 255 for i in ids):
+        raise ConfigError(f"{where}: mavlink.gcs_system_ids: expected one or more system ids in 1..255, "
+                          f"got {list(ids)}")
 
 
 def load_config(path: str | Path | None) -> Config:

@@ -76,25 +76,45 @@ def box_to_label_line(box: OrientedBox, width_px: int, height_px: int, cls: int 
 
 
 def label_line_to_box(line: str, width_px: int, height_px: int) -> tuple[int, OrientedBox]:
-    """Parse one ultralytics OBB label line back into (class, OrientedBox) in pixels."""
+    """Parse one ultralytics OBB label line back into (class, OrientedBox) in pixels.
+
+    ValueError (saying what is wrong) for a line that is not ``class x1 y1 ... x4 y4`` with a non-negative
+    integer class and finite normalised corners spanning a non-empty box, within half an image of it (the
+    rotated rectangle of a sleeve cut by the image edge may reach past the edge)."""
     parts = line.split()
     if len(parts) != 9:
-        raise ValueError(f"expected 9 fields (class + 4 corners), got {len(parts)}: {line!r}")
-    cls = int(float(parts[0]))
-    pts = np.array([float(v) for v in parts[1:]], np.float32).reshape(4, 2)
+        raise ValueError(f"expected 9 fields (class + 4 corners), got {len(parts)}: {line.strip()!r}")
+    try:
+        cls_f = float(parts[0])
+        coords = [float(v) for v in parts[1:]]
+    except ValueError:
+        raise ValueError(f"not numbers: {line.strip()!r}") from None
+    if not (math.isfinite(cls_f) and cls_f >= 0 and cls_f == int(cls_f)):
+        raise ValueError(f"class must be a non-negative integer, got {parts[0]!r}")
+    if not all(math.isfinite(v) and -0.5 <= v <= 1.5 for v in coords):
+        raise ValueError(f"corners must be normalised image coordinates (0..1): {line.strip()!r}")
+    pts = np.array(coords, np.float32).reshape(4, 2)
     pts[:, 0] *= width_px
     pts[:, 1] *= height_px
     (cx, cy), (w, h), a = cv2.minAreaRect(pts)
-    return cls, OrientedBox.from_min_area_rect(((float(cx), float(cy)), (float(w), float(h)), float(a)))
+    if not (w > 0.0 and h > 0.0):
+        raise ValueError(f"the four corners span no area: {line.strip()!r}")
+    return int(cls_f), OrientedBox.from_min_area_rect(((float(cx), float(cy)), (float(w), float(h)), float(a)))
 
 
 def read_labels(path: Path, width_px: int, height_px: int) -> list[tuple[int, OrientedBox]]:
+    """The labels of one image; none when the file does not exist. ValueError names the bad line."""
     if not path.exists():
         return []
+    if not path.is_file():
+        raise ValueError("not a file")
     out = []
-    for line in path.read_text().splitlines():
+    for k, line in enumerate(path.read_text().splitlines(), start=1):
         if line.strip():
-            out.append(label_line_to_box(line, width_px, height_px))
+            try:
+                out.append(label_line_to_box(line, width_px, height_px))
+            except ValueError as err:
+                raise ValueError(f"line {k}: {err}") from None
     return out
 
 

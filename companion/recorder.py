@@ -95,6 +95,12 @@ class FlightRecorder:
                     self._error = err
                     log.error("recorder: %s", err)
 
+    def abort(self) -> None:
+        """Stop and delete the partial file: nothing appears under the final name (a run that never started)."""
+        self._queue.put(_STOP)
+        self._thread.join()
+        self._writer.abort()
+
     def close(self) -> Path:
         """Flush everything queued and finish the file (atomic rename). Returns the final path."""
         self._queue.put(_STOP)

@@ -47,11 +47,24 @@ def _run(args: argparse.Namespace) -> int:
     from companion.errors import CompanionError
     from companion.infer.bench import bench_models, spin_settings
     from companion.infer.detector import shipped_model_path
+    from companion.outputs import check_output_file
 
+    if args.runs < 1 or args.warmup < 0 or args.threads < 1:
+        raise CompanionError(f"--runs, --warmup, --threads: expected >= 1, >= 0, >= 1, got {args.runs}, "
+                             f"{args.warmup}, {args.threads}")
+    if args.json:
+        check_output_file(args.json)
     models = [Path(m) for m in args.model] or [shipped_model_path()]
+    import onnxruntime as ort
+
     for m in models:
         if not m.is_file():
             raise CompanionError(f"{m}: model not found")
+        try:
+            ort.InferenceSession(str(m), providers=["CPUExecutionProvider"])
+        except Exception as err:  # onnxruntime raises its own exception types, several lines long
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise CompanionError(f"{m}: not a loadable ONNX model ({first[:200]})") from err
     spins = spin_settings(args.spin_wait)
     res = bench_models(
         [m for _ in spins for m in models],

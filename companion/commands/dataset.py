@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from typing import Any
 
@@ -31,13 +32,19 @@ def register(sub: Any) -> None:
 
 def _synth(args: argparse.Namespace) -> int:
     from companion.dataset import DatasetOptions, generate_dataset
+    from companion.outputs import check_output_dir
 
     if args.n <= 0:
         raise CompanionError(f"--n must be positive, got {args.n}")
-    if not 0.3 <= args.min_distance < args.max_distance:
+    if args.seed < 0:
+        raise CompanionError(f"--seed must be non-negative, got {args.seed}")
+    if args.start < 0:
+        raise CompanionError(f"--start must be non-negative, got {args.start}")
+    if not (math.isfinite(args.max_distance) and 0.3 <= args.min_distance < args.max_distance <= 100.0):
         raise CompanionError(
-            f"need 0.3 <= --min-distance < --max-distance, got {args.min_distance}, {args.max_distance}"
+            f"need 0.3 <= --min-distance < --max-distance <= 100, got {args.min_distance}, {args.max_distance}"
         )
+    check_output_dir(args.out)
     opts = DatasetOptions(distance_m=(args.min_distance, args.max_distance))
     t0 = time.perf_counter()
     out = generate_dataset(

@@ -32,6 +32,7 @@ def register(sub: Any) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from companion.config import Config, load_config
+    from companion.errors import CompanionError
     from companion.evaluation.detector_eval import (
         HELD_OUT_N,
         HELD_OUT_SEED,
@@ -40,13 +41,22 @@ def _run(args: argparse.Namespace) -> int:
         synthetic_held_out,
     )
     from companion.infer.detector import Detector
+    from companion.outputs import check_output_file
 
+    if args.n is not None and args.n < 1:
+        raise CompanionError(f"--n: expected a positive number of images, got {args.n}")
+    if not 0.0 < args.iou <= 1.0:
+        raise CompanionError(f"--iou: expected a threshold in (0, 1], got {args.iou}")
+    if args.threads is not None and args.threads < 1:
+        raise CompanionError(f"--threads: expected at least 1, got {args.threads}")
+    if args.json:
+        check_output_file(args.json)
     cfg = load_config(args.config).detector if args.config else Config().detector
     if args.threads:
         cfg = replace(cfg, threads=args.threads)
     det = Detector(args.model, cfg)
     if args.data:
-        samples = load_labelled_dir(args.data, args.n)
+        samples = load_labelled_dir(args.data, args.n, cfg.num_classes, cfg.class_id)
         source = str(args.data)
     else:
         samples = synthetic_held_out(args.n or HELD_OUT_N, HELD_OUT_SEED)

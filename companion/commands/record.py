@@ -20,6 +20,7 @@ from companion.camera.base import SOURCE_KINDS, open_source
 from companion.camera.mcap_writer import FrameTopics, McapWriter
 from companion.config import load_config
 from companion.errors import ConfigError, RecordingError
+from companion.outputs import check_output_file
 
 
 def register(sub: Any) -> None:
@@ -57,8 +58,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if cam.path and Path(cam.path).resolve() == out.resolve():
         raise RecordingError(f"{out}: the output is the recording being read")
-    if out.exists() and not args.force:
-        raise RecordingError(f"{out}: already exists (use --force to overwrite)")
+    check_output_file(out, force=args.force)
     compress = args.compress or ("png" if cfg.record.compress_color else None)
     depth_enc = args.depth_encoding
     if depth_enc == "auto":

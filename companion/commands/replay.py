@@ -28,6 +28,7 @@ from companion.camera.base import open_recording
 from companion.camera.mcap_source import McapSource, _scan_topics, check_mcap_file
 from companion.config import Config, load_config
 from companion.errors import CompanionError, RecordingError
+from companion.outputs import check_output_dir, check_output_file
 from companion.pipeline import BoxDetector
 from companion.replay import (  # FrameStats, Gap, frame_stats: kept importable from here
     GAP_FACTOR,
@@ -59,6 +60,7 @@ def register(sub: Any) -> None:
     p.add_argument("--out", default=None, metavar="ANNOTATED.mcap",
                    help="write the frames with the detections, estimates and setpoints for Foxglove")
     p.add_argument("--report", default=None, metavar="DIR", help="PNG plots and summary.json in DIR")
+    p.add_argument("--force", action="store_true", help="overwrite the --out file if it exists")
     p.add_argument("--model", default=None, metavar="M.onnx",
                    help="detector model (default: the shipped one)")
     p.add_argument("--detections", choices=DETECTIONS, default="model",
@@ -186,6 +188,13 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     if args.frames is not None and args.frames < 1:
         raise CompanionError(f"--frames: expected a positive count, got {args.frames}")
+    # every output checked before any work: nothing is written when one of them cannot be
+    if args.out:
+        check_output_file(args.out, force=args.force, inputs=(path,))
+    if args.json:
+        check_output_file(args.json, inputs=(path,))
+    if args.report:
+        check_output_dir(args.report)
     if args.report:
         try:
             import matplotlib  # noqa: F401

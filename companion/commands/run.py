@@ -20,6 +20,7 @@ def register(sub: Any) -> None:
     p.add_argument("--config", default=None,
                    help=f"configuration file (default: {DEFAULT_CONFIG_PATH} if it exists, else built-in)")
     p.add_argument("--record", default=None, metavar="OUT.mcap", help="record the flight to an MCAP file")
+    p.add_argument("--force", action="store_true", help="overwrite the --record file if it exists")
     p.set_defaults(func=_run)
 
 
@@ -37,6 +38,10 @@ def _run(args: argparse.Namespace) -> int:
 
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 PID`: every thread's stack to stderr
     cfg = resolve_config(args.config)
+    if args.record is not None:
+        from companion.outputs import check_output_file
+
+        check_output_file(args.record, force=args.force, inputs=(cfg.camera.path,))
     if args.log_level is None:
         logging.getLogger().setLevel(getattr(logging, cfg.log_level.upper()))
     return asyncio.run(run_daemon(cfg, args.record))
@@ -91,6 +96,7 @@ async def run_daemon(cfg: Config, record: str | None) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
     status = 1
+    daemon: Any = None
     try:
         async with link:
             daemon = Daemon(cfg, source_factory=make_source_factory(cfg, link), link=link,
@@ -113,8 +119,12 @@ async def run_daemon(cfg: Config, record: str | None) -> int:
                 ready_task.cancel()
     finally:
         if recorder is not None:
-            path = recorder.close()
-            log.info("recording written to %s", Path(path))
+            if daemon is not None and daemon.stats.frames > 0:
+                path = recorder.close()
+                log.info("recording written to %s", Path(path))
+            else:  # start-up failed: leave whatever was at that path alone
+                recorder.abort()
+                log.info("nothing recorded (the daemon did not start)")
         notifier.close()
     log.info("stopped")
     return status

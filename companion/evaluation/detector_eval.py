@@ -240,8 +240,13 @@ def unlabelled_from_meta(meta: dict[str, object]) -> tuple[OrientedBox, ...]:
     return tuple(out)
 
 
-def load_labelled_dir(root: str, limit: int | None = None) -> list[EvalSample]:
-    """An ultralytics-OBB-format directory: images/*.png|jpg with labels/<stem>.txt (and optional meta/)."""
+def load_labelled_dir(root: str, limit: int | None = None, num_classes: int = 1,
+                      class_id: int = 0) -> list[EvalSample]:
+    """An ultralytics-OBB-format directory: images/*.png|jpg with labels/<stem>.txt (and optional meta/).
+
+    The truths are the labels of ``class_id``; a class outside ``0 .. num_classes - 1`` is an error (labels
+    made for another model). An image without a label file has no sleeve, but a directory without any label
+    file is an error (the wrong directory)."""
     import json
     from pathlib import Path
 
@@ -251,6 +256,10 @@ def load_labelled_dir(root: str, limit: int | None = None) -> list[EvalSample]:
     from companion.errors import CompanionError
 
     r = Path(root)
+    if not r.is_dir():
+        raise CompanionError(f"{root}: {'not a directory' if r.exists() else 'no such directory'}")
+    if limit is not None and limit < 1:
+        raise CompanionError(f"--n: expected a positive number of images, got {limit}")
     imgdir = r / "images" if (r / "images").is_dir() else r
     paths = sorted(p for p in imgdir.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp"))
     if not paths:
@@ -258,16 +267,24 @@ def load_labelled_dir(root: str, limit: int | None = None) -> list[EvalSample]:
             f"{root}: no images found (expected {root}/images/*.png and {root}/labels/*.txt)"
         )
     labdir = r / "labels" if (r / "labels").is_dir() else imgdir
+    if not any(labdir.glob("*.txt")):
+        raise CompanionError(f"{root}: no label files (expected {labdir}/<image name>.txt in the ultralytics "
+                             "OBB format)")
     out = []
     for p in paths[:limit]:
         im = cv2.imread(str(p), cv2.IMREAD_COLOR)
         if im is None:
             raise CompanionError(f"{p}: cannot read image")
         h, w = im.shape[:2]
+        lab_path = labdir / f"{p.stem}.txt"
         try:
-            labs = read_labels(labdir / f"{p.stem}.txt", w, h)
-        except ValueError as err:
-            raise CompanionError(f"{labdir / (p.stem + '.txt')}: {err}") from err
+            labs = read_labels(lab_path, w, h)
+        except (ValueError, OSError) as err:
+            raise CompanionError(f"{lab_path}: {err}") from err
+        bad = [c for c, _ in labs if c >= num_classes]
+        if bad:
+            raise CompanionError(f"{lab_path}: class {bad[0]} but the model has {num_classes} "
+                                 f"class{'es' if num_classes != 1 else ''}")
         dist = None
         unl: tuple[OrientedBox, ...] = ()
         mp = r / "meta" / f"{p.stem}.json"
@@ -278,7 +295,8 @@ def load_labelled_dir(root: str, limit: int | None = None) -> list[EvalSample]:
                 unl = unlabelled_from_meta(meta)
             except (ValueError, TypeError, AttributeError) as err:
                 raise CompanionError(f"{mp}: not a frame meta file ({err})") from err
-        out.append(EvalSample(p.stem, np.asarray(im, dtype=np.uint8), tuple(b for _, b in labs), dist, unl))
+        truths = tuple(b for c, b in labs if c == class_id)
+        out.append(EvalSample(p.stem, np.asarray(im, dtype=np.uint8), truths, dist, unl))
     return out
 
 

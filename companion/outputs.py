@@ -1,0 +1,54 @@
+"""Checks of output paths before any work is done: an error names the path, and nothing is half-written."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable
+from pathlib import Path
+
+from companion.errors import CompanionError
+
+__all__ = ["check_output_dir", "check_output_file"]
+
+
+def _parent_writable(p: Path) -> None:
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise CompanionError(f"{p}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise CompanionError(f"{p}: cannot write in {parent}")
+
+
+def check_output_file(path: str | os.PathLike[str], *, force: bool = True,
+                      inputs: Iterable[str | os.PathLike[str] | None] = ()) -> Path:
+    """``path`` may be written: not a directory, not one of ``inputs``, in a writable directory, and (unless
+    ``force``) not an existing file."""
+    p = Path(path)
+    for i in inputs:
+        if i is not None and Path(i).exists() and p.exists() and p.resolve() == Path(i).resolve():
+            raise CompanionError(f"{p}: is the input being read; write the output elsewhere")
+    if p.is_dir():
+        raise CompanionError(f"{p}: is a directory (give a file name)")
+    if p.exists() and not force:
+        raise CompanionError(f"{p}: already exists (use --force to overwrite)")
+    _parent_writable(p)
+    return p
+
+
+def check_output_dir(path: str | os.PathLike[str]) -> Path:
+    """``path`` is, or can be created as, a writable directory."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise CompanionError(f"{p}: exists and is not a directory")
+    if p.is_dir():
+        if not os.access(p, os.W_OK | os.X_OK):
+            raise CompanionError(f"{p}: cannot write in it")
+        return p
+    q = p
+    while not q.exists():  # the nearest existing ancestor must be a writable directory
+        q = q.parent
+    if not q.is_dir():
+        raise CompanionError(f"{p}: {q} is not a directory")
+    if not os.access(q, os.W_OK | os.X_OK):
+        raise CompanionError(f"{p}: cannot create it in {q}")
+    return p

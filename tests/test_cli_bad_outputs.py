@@ -1,0 +1,145 @@
+"""Bad input and bad output paths on the command line: one clear line, a non-zero exit, nothing written."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from companion.cli import main
+
+try:
+    from tests.test_camera_cli import one_error_line, recording
+except ImportError:  # run from tests/
+    from test_camera_cli import one_error_line, recording  # type: ignore[no-redef]
+
+
+def test_replay_refuses_to_write_over_its_own_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rec = recording(tmp_path)
+    before = rec.read_bytes()
+    assert main(["replay", str(rec), "--out", str(rec)]) == 2
+    assert "is the input being read" in one_error_line(capsys)
+    assert rec.read_bytes() == before
+
+
+def test_replay_refuses_an_existing_output_without_force_and_checks_outputs_first(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rec = recording(tmp_path)
+    out = tmp_path / "annotated.mcap"
+    out.write_bytes(b"keep me")
+    assert main(["replay", str(rec), "--out", str(out)]) == 2
+    assert "already exists (use --force" in one_error_line(capsys)
+    assert out.read_bytes() == b"keep me"
+    fresh = tmp_path / "fresh.mcap"
+    assert main(["replay", str(rec), "--out", str(fresh), "--json", str(tmp_path / "no" / "dir" / "s.json")]) == 2
+    assert "does not exist" in one_error_line(capsys)
+    assert not fresh.exists() and not list(tmp_path.glob("fresh.mcap*"))
+
+
+def test_run_refuses_an_existing_recording_and_a_failed_start_leaves_it_alone(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    prev = tmp_path / "prev_flight.mcap"
+    prev.write_bytes(b"last flight")
+
+    def run(*args: str) -> subprocess.CompletedProcess[str]:  # the daemon installs signal handlers: a process
+        return subprocess.run([sys.executable, "-m", "companion", "run", *args], capture_output=True, text=True,
+                              timeout=60, cwd=tmp_path)
+
+    r = run("--record", str(prev))
+    assert r.returncode == 2 and "already exists (use --force" in r.stderr
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("mavlink:\n  url: \"udpout:256.1.1.1:1\"\n")
+    r = run("--config", str(bad), "--record", str(prev), "--force")
+    assert r.returncode != 0 and "error" in r.stderr
+    assert prev.read_bytes() == b"last flight" and not list(tmp_path.glob("*.partial"))
+
+
+def _labelled(tmp_path: Path, label: str) -> Path:
+    import cv2
+    import numpy as np
+
+    d = tmp_path / "set"
+    (d / "images").mkdir(parents=True)
+    (d / "labels").mkdir()
+    cv2.imwrite(str(d / "images" / "a.png"), np.zeros((48, 64, 3), np.uint8))
+    (d / "labels" / "a.txt").write_text(label + "\n")
+    return d
+
+
+@pytest.mark.parametrize(("label", "why"), [
+    ("7 0.1 0.1 0.2 0.1 0.2 0.2 0.1 0.2", "class 7 but the model has 1 class"),
+    ("0 0.1 0.1 0.2 0.1 0.2 0.2 0.1 1e9", "normalised image coordinates"),
+    ("0 nan 0.1 0.2 0.1 0.2 0.2 0.1 0.2", "normalised image coordinates"),
+    ("0 0.5 0.5 0.5 0.5 0.5 0.5 0.5 0.5", "span no area"),
+    ("0 0.1 0.1 0.2", "expected 9 fields"),
+    ("x 0.1 0.1 0.2 0.1 0.2 0.2 0.1 0.2", "not numbers"),
+])
+def test_eval_names_the_file_and_line_of_a_bad_label(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                     label: str, why: str) -> None:
+    d = _labelled(tmp_path, label)
+    assert main(["eval", "detector", "--data", str(d)]) == 2
+    line = one_error_line(capsys)
+    assert "a.txt" in line and why in line
+    if "class" not in why:
+        assert "a.txt: line 1" in line
+
+
+def test_eval_of_a_directory_without_labels_or_missing_is_an_error(tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    d = _labelled(tmp_path, "0 0.1 0.1 0.2 0.1 0.2 0.2 0.1 0.2")
+    (d / "labels" / "a.txt").unlink()
+    (d / "labels").rmdir()
+    assert main(["eval", "detector", "--data", str(d)]) == 2
+    assert "no label files" in one_error_line(capsys)
+    assert main(["eval", "detector", "--data", str(tmp_path / "nope")]) == 2
+    assert "no such directory" in one_error_line(capsys)
+    for flags, why in ((["--n", "0"], "--n"), (["--iou", "5"], "--iou"), (["--threads", "-2"], "--threads")):
+        assert main(["eval", "detector", "--data", str(d), *flags]) == 2
+        assert why in one_error_line(capsys)
+
+
+@pytest.mark.parametrize(("flags", "why"), [
+    (["--seed", "-1"], "--seed"), (["--start", "-5"], "--start"), (["--max-distance", "inf"], "--max-distance"),
+])
+def test_dataset_synth_refuses_bad_arguments_before_writing(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                            flags: list[str], why: str) -> None:
+    out = tmp_path / "ds"
+    seed = [] if "--seed" in flags else ["--seed", "1"]
+    assert main(["dataset", "synth", "--out", str(out), "--n", "2", *seed, *flags]) == 2
+    assert why in one_error_line(capsys)
+    assert not out.exists()
+
+
+def test_dataset_synth_into_a_file_is_an_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main(["dataset", "synth", "--out", str(f), "--n", "2", "--seed", "1"]) == 2
+    assert "is not a directory" in one_error_line(capsys)
+
+
+def test_bench_refuses_a_file_that_is_not_onnx_and_zero_runs(tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"not onnx")
+    assert main(["bench", "detector", "--model", str(junk), "--runs", "5"]) == 2
+    assert "not a loadable ONNX model" in one_error_line(capsys)
+    assert main(["bench", "detector", "--runs", "0"]) == 2
+    assert "--runs" in one_error_line(capsys)
+
+
+@pytest.mark.parametrize(("yaml_text", "why"), [
+    ("camera:\n  intrinsics: [0, -5, 100, 100]\n", "camera.intrinsics"),
+    ("mavlink:\n  gcs_system_ids: [999]\n", "mavlink.gcs_system_ids"),
+    ("mavlink:\n  gcs_system_ids: []\n", "mavlink.gcs_system_ids"),
+    ("localization:\n  expected_diameter_m: [0.2, 0.01]\n", "localization.expected_diameter_m"),
+    ("localization:\n  min_depth_m: 9.0\n  max_depth_m: 5.0\n", "localization.min_depth_m"),
+])
+def test_config_check_refuses_inconsistent_values(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                  yaml_text: str, why: str) -> None:
+    p = tmp_path / "c.yaml"
+    p.write_text(yaml_text)
+    assert main(["config", "check", str(p)]) == 2
+    assert why in one_error_line(capsys)
