@@ -248,13 +248,19 @@ def _check_range(v: float, path: str, where: str, meta: dict[str, Any]) -> None:
         raise ConfigError(f"{where}: {path}: expected a value in [{lo}, {hi}], got {v:g}")
 
 
+def _shown(key: Any) -> str:
+    """A key as written, quoted when it holds anything unprintable (a newline would split the error line)."""
+    k = str(key)
+    return k if k.isprintable() else repr(k)
+
+
 def _build(cls: type[T], data: dict[str, Any], prefix: str, where: str) -> T:
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     for key in data:
         if key not in fields:
             known = ", ".join(sorted(fields))
-            raise ConfigError(f"{where}: {prefix}{key}: unknown key (expected one of: {known})")
+            raise ConfigError(f"{where}: {prefix}{_shown(key)}: unknown key (expected one of: {known})")
     kwargs = {}
     for name, value in data.items():
         kwargs[name] = _convert(value, hints[name], f"{prefix}{name}", where, dict(fields[name].metadata))
@@ -277,7 +283,7 @@ def parse_config(data: Any, where: str = "<config>") -> Config:
             raise ConfigError(f"{where}: {key!r}: keys must be strings")
         if key not in hints:
             known = ", ".join(f.name for f in dataclasses.fields(Config))
-            raise ConfigError(f"{where}: {key}: unknown key (expected one of: {known})")
+            raise ConfigError(f"{where}: {_shown(key)}: unknown key (expected one of: {known})")
         tp = hints[key]
         if dataclasses.is_dataclass(tp):
             if value is None:
@@ -333,6 +339,25 @@ def _cross_check(cfg: Config, where: str) -> None:
                           f"got {list(ids)}")
 
 
+class UniqueKeyLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses a key given twice in one mapping (PyYAML keeps the last silently)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(None, None, f"key {str(key)!r} given twice",
+                                                        key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+def load_yaml(text: str) -> Any:
+    """``yaml.safe_load`` refusing duplicate keys (``yaml.YAMLError``)."""
+    return yaml.load(text, Loader=UniqueKeyLoader)  # a SafeLoader subclass: no arbitrary objects
+
+
 def load_config(path: str | Path | None) -> Config:
     """Load a YAML file (None: the built-in defaults)."""
     if path is None:
@@ -345,7 +370,7 @@ def load_config(path: str | Path | None) -> Config:
     except (OSError, UnicodeDecodeError) as err:
         raise ConfigError(f"{p}: cannot read: {err}") from err
     try:
-        data = yaml.safe_load(text)
+        data = load_yaml(text)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""

@@ -143,3 +143,29 @@ def test_config_check_refuses_inconsistent_values(tmp_path: Path, capsys: pytest
     p.write_text(yaml_text)
     assert main(["config", "check", str(p)]) == 2
     assert why in one_error_line(capsys)
+
+
+def test_a_key_given_twice_in_a_config_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    p = tmp_path / "c.yaml"
+    p.write_text("guidance:\n  max_radius_m: 5.0\n  max_radius_m: 50.0\n")
+    assert main(["config", "check", str(p)]) == 2
+    line = one_error_line(capsys)
+    assert "max_radius_m" in line and "given twice" in line and "line 3" in line
+
+
+def test_an_unknown_key_with_a_newline_stays_on_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    p = tmp_path / "c.yaml"
+    p.write_text('"bad\\nkey": 1\n')
+    assert main(["config", "check", str(p)]) == 2
+    assert "unknown key" in one_error_line(capsys)
+
+
+def test_a_scenario_with_an_unknown_top_level_key_is_refused(tmp_path: Path) -> None:
+    from companion.errors import ScenarioError
+    from companion.sim.scenario import load_scenario
+
+    text = (Path(__file__).resolve().parents[1] / "companion" / "data" / "scenarios" / "paper-table5.yaml").read_text()
+    p = tmp_path / "s.yaml"
+    p.write_text(text + "wind: {speed_mps: 3}\n")
+    with pytest.raises(ScenarioError, match="'wind': unknown key"):
+        load_scenario(str(p))

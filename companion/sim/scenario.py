@@ -13,6 +13,7 @@ from typing import Any
 
 import yaml
 
+from companion.config import load_yaml
 from companion.domain import Vec3
 from companion.errors import ScenarioError
 
@@ -157,6 +158,9 @@ def _run(d: Any, where: str, index: int) -> Run:
 def parse_scenario(data: Any, name: str, where: str) -> Scenario:
     if not isinstance(data, dict) or "runs" not in data:
         raise ScenarioError(f"{where}: expected a mapping with a 'runs' list")
+    extra = sorted(str(k) for k in data if k != "runs")
+    if extra:
+        raise ScenarioError(f"{where}: {extra[0]!r}: unknown key (expected only 'runs')")
     runs = data["runs"]
     if not isinstance(runs, list) or not runs:
         raise ScenarioError(f"{where}: runs: expected a non-empty list")
@@ -186,7 +190,7 @@ def load_scenario(name_or_path: str) -> Scenario:
         raise ScenarioError(f"unknown scenario {name_or_path!r} (built-in: {', '.join(builtin_scenarios())}; "
                             "or give a .yaml file)")
     try:
-        data = yaml.safe_load(text)
+        data = load_yaml(text)
     except yaml.YAMLError as err:
         raise ScenarioError(f"{where}: not valid YAML: {getattr(err, 'problem', err)}") from err
     return parse_scenario(data, name, where)
