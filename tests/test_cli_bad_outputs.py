@@ -169,3 +169,34 @@ def test_a_scenario_with_an_unknown_top_level_key_is_refused(tmp_path: Path) -> 
     p.write_text(text + "wind: {speed_mps: 3}\n")
     with pytest.raises(ScenarioError, match="'wind': unknown key"):
         load_scenario(str(p))
+
+
+def test_a_conversion_cut_short_by_a_broken_recording_says_what_it_kept(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Four good frames, then a colour image in an encoding we cannot read: the shorter recording is a valid
+    file, and the one error line says so (it used to say nothing of it)."""
+    from companion.camera import McapSource, McapWriter, ros_msgs
+
+    try:
+        from tests.fixtures.camera_fixtures import K_SMALL, make_frames
+        from tests.test_camera_cli import COLOR, DEPTH, INFO, put
+    except ImportError:
+        from fixtures.camera_fixtures import K_SMALL, make_frames  # type: ignore[no-redef]
+        from test_camera_cli import COLOR, DEPTH, INFO, put  # type: ignore[no-redef]
+
+    frames = make_frames(5)
+    src = tmp_path / "broken.mcap"
+    with McapWriter(src) as w:
+        for f in frames[:4]:
+            w.write_frame(f)
+        t = frames[4].t_ns
+        put(w, INFO, ros_msgs.CAMERA_INFO, ros_msgs.camera_info_msg(K_SMALL, t, "c"), t)
+        put(w, COLOR, ros_msgs.IMAGE, ros_msgs.image_msg(frames[4].color_bgr, "rgb8", t, "c")
+            | {"encoding": "yuv422"}, t)
+        put(w, DEPTH, ros_msgs.IMAGE, ros_msgs.image_msg(frames[4].depth_m, "32FC1", t, "c"), t)
+    out = tmp_path / "out.mcap"
+    assert main(["record", str(out), "--source", "mcap", "--path", str(src)]) == 2
+    line = one_error_line(capsys)
+    assert "unsupported colour encoding" in line and f"{out} keeps the 4 frames before it" in line
+    assert len(list(McapSource(out).frames_sync())) == 4

@@ -19,7 +19,7 @@ from typing import Any
 from companion.camera.base import SOURCE_KINDS, open_source
 from companion.camera.mcap_writer import FrameTopics, McapWriter
 from companion.config import load_config
-from companion.errors import ConfigError, RecordingError
+from companion.errors import CompanionError, ConfigError, RecordingError
 from companion.outputs import check_output_file
 
 
@@ -113,4 +113,9 @@ async def _record(src: Any, out: Path, topics: FrameTopics, *, frames: int | Non
         # has finished the file on the way out; report it like any other end.
         if n == 0:
             raise
+    except CompanionError as err:
+        # the source failed part way: the writer finished a shorter recording; the one error line says so
+        if n > 0 and out.exists():
+            raise type(err)(f"{err} ({out} keeps the {n} frames before it)") from err
+        raise
     return n, first_t, last_t, shape
