@@ -200,3 +200,26 @@ def test_a_conversion_cut_short_by_a_broken_recording_says_what_it_kept(
     line = one_error_line(capsys)
     assert "unsupported colour encoding" in line and f"{out} keeps the 4 frames before it" in line
     assert len(list(McapSource(out).frames_sync())) == 4
+
+
+def test_a_garbage_schema_is_one_error_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The vendored rosidl parser prints a line of its own before raising; only ours reaches stderr."""
+    from companion.camera import FrameTopics, McapWriter, ros_msgs
+
+    try:
+        from tests.fixtures.camera_fixtures import K_SMALL, make_frames
+        from tests.test_camera_cli import put
+    except ImportError:
+        from fixtures.camera_fixtures import K_SMALL, make_frames  # type: ignore[no-redef]
+        from test_camera_cli import put  # type: ignore[no-redef]
+
+    f = make_frames(1)[0]
+    topics = FrameTopics()
+    p = tmp_path / "g.mcap"
+    with McapWriter(p) as w:
+        put(w, topics.info, ros_msgs.CAMERA_INFO, ros_msgs.camera_info_msg(K_SMALL, 0, "c"), 0)
+        w.write(topics.color, "sensor_msgs/msg/Image", "ros2msg", "this is not a msgdef !!!", "cdr",
+                b"\x00\x01\x00\x00", 0)
+        put(w, topics.depth, ros_msgs.IMAGE, ros_msgs.image_msg(f.depth_m, "32FC1", 0, "c"), 0)
+    assert main(["replay", str(p)]) == 2
+    assert "cannot parse its schema" in one_error_line(capsys)

@@ -14,6 +14,8 @@ byte the valid data ends.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import io
 import os
 from collections import deque
 from collections.abc import AsyncIterator, Callable, Iterator
@@ -304,7 +306,9 @@ class McapSource(BaseSource):
                 raise RecordingError(f"{self.path}: topic {m.channel.topic}: unsupported message encoding "
                                      f"{m.channel.message_encoding!r} (expected cdr)")
             try:
-                found = self._factory.decoder_for(m.channel.message_encoding, m.schema)
+                # the vendored rosidl parser prints its own line to stderr before raising: our error says it
+                with contextlib.redirect_stderr(io.StringIO()):
+                    found = self._factory.decoder_for(m.channel.message_encoding, m.schema)
             except Exception as err:
                 raise RecordingError(f"{self.path}: topic {m.channel.topic}: cannot parse its schema: "
                                      f"{err}") from err
