@@ -7,7 +7,8 @@ Tasks (one ``asyncio.TaskGroup`` owns them all):
   (``asyncio.to_thread``), publishes the estimate;
 - guidance: a fixed-rate tick (``guidance.rate_hz``) running the pure ``guidance_step`` and streaming its
   setpoint; it never awaits perception or the camera, so neither can stall the stream;
-- watchdog: sd_notify WATCHDOG=1 only while the guidance tick and the camera are alive, STATUS= the state.
+- watchdog: sd_notify WATCHDOG=1 only while the guidance tick runs and, when no approach is active, the camera
+  delivers and no inference hangs (``watchdog_problem``); STATUS= the state.
 
 A crash in the camera or perception task is logged and restarted; meanwhile frames go stale and guidance
 holds, then aborts. A crash in the guidance tick itself stops streaming and asks PX4 to hold (AUTO_LOITER),
@@ -83,6 +84,30 @@ class DaemonStats:
                 del v[: len(v) - n]
 
 
+# The watchdog (WATCHDOG=1) means "healthy"; withheld, systemd restarts the daemon after WatchdogSec.
+WATCHDOG_TICK_S = 1.0  # the guidance tick must have run this recently
+WATCHDOG_CAMERA_S = 10.0  # while IDLE: a frame this recently (a camera gone for good is a restart)
+WATCHDOG_INFERENCE_S = 10.0  # one perception call longer than this is a hang (a stuck runtime or driver)
+
+
+def watchdog_problem(now: float, last_tick: float, last_camera: float, perception_busy_since: float | None,
+                     state: ApproachState) -> str | None:
+    """Why the watchdog must be withheld now, or None (healthy). Pure.
+
+    During an approach only a stuck guidance tick withholds it: camera or perception trouble makes guidance
+    hold and abort and hand PX4 back, and a restart by systemd (SIGABRT, then SIGKILL) would cut that short.
+    """
+    if now - last_tick >= WATCHDOG_TICK_S:
+        return f"guidance tick {now - last_tick:.1f} s ago"
+    if state is not ApproachState.IDLE:
+        return None
+    if now - last_camera >= WATCHDOG_CAMERA_S:
+        return f"camera: no frame for {now - last_camera:.1f} s"
+    if perception_busy_since is not None and now - perception_busy_since >= WATCHDOG_INFERENCE_S:
+        return f"perception: one frame has taken {now - perception_busy_since:.1f} s (stuck)"
+    return None
+
+
 class Daemon:
     def __init__(self, cfg: Config, *, source_factory: Callable[[], BaseSource], link: MavLink,
                  perception: Perception, clock: Callable[[], int] = time.monotonic_ns,
@@ -111,6 +136,7 @@ class Daemon:
         self._offboard_request_task: asyncio.Task[None] | None = None
         self._last_tick_wall = 0.0
         self._last_camera_wall = 0.0
+        self._perception_busy_since: float | None = None  # wall time the current inference began
         # (frame t_ns, arrival) of the newest perception result that has not reached a setpoint yet
         self._awaiting_setpoint_for: tuple[int, int] | None = None
         self._tg: asyncio.TaskGroup | None = None
@@ -196,7 +222,9 @@ class Daemon:
 
     async def _perception_loop(self) -> None:
         while True:
+            self._perception_busy_since = None
             frame, arrival_ns = await self._mailbox.get()
+            self._perception_busy_since = time.monotonic()
             # never place an observation with a pose much older than the frame (a stalled position stream)
             vehicle = self.link.vehicle_state_at(frame.t_ns, max_age_s=MAX_POSE_AGE_S)
             res = await asyncio.to_thread(self.perception.process, frame, vehicle)
@@ -357,12 +385,12 @@ class Daemon:
             if now >= next_stats:
                 next_stats = now + 60.0
                 self._log_stats()
-            alive = now - self._last_tick_wall < 1.0 and now - self._last_camera_wall < 10.0
-            if alive:
+            problem = watchdog_problem(now, self._last_tick_wall, self._last_camera_wall,
+                                       self._perception_busy_since, self.guidance.state)
+            if problem is None:
                 self.notifier.watchdog()
             else:
-                log.warning("watchdog withheld: guidance tick %.1f s ago, camera %.1f s ago",
-                            now - self._last_tick_wall, now - self._last_camera_wall)
+                log.warning("watchdog withheld: %s", problem)
 
     def _log_stats(self) -> None:
         import numpy as np
@@ -418,6 +446,11 @@ class Daemon:
 
     async def _shutdown(self) -> None:
         """Stop streaming; if PX4 was following us, ask it to hold where it is."""
+        task = self._offboard_request_task
+        if task is not None and not task.done():  # no OFFBOARD resend may land after our AUTO_LOITER
+            task.cancel()
+            with contextlib.suppress(BaseException):
+                await task
         state = self.guidance.state
         if state is not ApproachState.IDLE:
             log.info("stopping: ending the approach (%s) and asking PX4 to hold", state.name)

@@ -183,3 +183,39 @@ def test_px4_may_follow_us_until_a_heartbeat_after_our_request_says_otherwise():
     daemon._t_offboard_request_ns = t_req
     assert daemon.px4_may_follow_us(before), "no heartbeat since the request: PX4 may have switched"
     assert not daemon.px4_may_follow_us(after), "a later heartbeat shows PX4 did not switch"
+
+
+def test_the_watchdog_is_withheld_only_for_what_a_restart_fixes():
+    from companion.daemon import WATCHDOG_CAMERA_S, WATCHDOG_INFERENCE_S, watchdog_problem
+
+    now, ok = 1000.0, 999.9
+    assert watchdog_problem(now, ok, ok, None, ApproachState.IDLE) is None
+    assert "guidance tick" in (watchdog_problem(now, now - 2.0, ok, None, ApproachState.HOLD) or "")
+    # camera gone or inference stuck: a restart while IDLE, but never during an approach (guidance holds,
+    # aborts and hands PX4 back; SIGABRT/SIGKILL from systemd would cut that short)
+    cam_gone = now - WATCHDOG_CAMERA_S - 1
+    stuck = now - WATCHDOG_INFERENCE_S - 1
+    assert "camera" in (watchdog_problem(now, ok, cam_gone, None, ApproachState.IDLE) or "")
+    assert "stuck" in (watchdog_problem(now, ok, ok, stuck, ApproachState.IDLE) or "")
+    for state in (ApproachState.HOVER_IDENTIFY, ApproachState.HOLD, ApproachState.ABORT):
+        assert watchdog_problem(now, ok, cam_gone, stuck, state) is None
+
+
+def test_a_worker_thread_stuck_after_shutdown_does_not_hold_the_exit():
+    import subprocess
+    import sys
+
+    code = (
+        "import asyncio, time\n"
+        "from companion.commands.run import _run_to_the_end\n"
+        "async def main():\n"
+        "    asyncio.get_running_loop().run_in_executor(None, time.sleep, 30)  # a hung driver call\n"
+        "    await asyncio.sleep(0.1)\n"
+        "    return 3\n"
+        "_run_to_the_end(main())\n"
+        "raise SystemExit(0)  # not reached: os._exit(3)\n"
+    )
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 3 and time.monotonic() - t0 < 20
+    assert "worker thread is stuck" in r.stdout + r.stderr

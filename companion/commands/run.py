@@ -44,7 +44,51 @@ def _run(args: argparse.Namespace) -> int:
         check_output_file(args.record, force=args.force, inputs=(cfg.camera.path,))
     if args.log_level is None:
         logging.getLogger().setLevel(getattr(logging, cfg.log_level.upper()))
-    return asyncio.run(run_daemon(cfg, args.record))
+    return _run_to_the_end(run_daemon(cfg, args.record))
+
+
+# After the daemon has shut down (hand-back sent, recording closed), worker threads get this long to finish;
+# a thread stuck in a driver or the runtime must not keep the process past systemd's TimeoutStopSec.
+EXECUTOR_GRACE_S = 2.0
+
+
+def _run_to_the_end(main_coro: Any) -> int:
+    """``asyncio.run``, except that a worker thread stuck in a blocking call (librealsense, onnxruntime) does
+    not hold the exit: everything of ours is done by then, so the process ends with ``os._exit``."""
+    import concurrent.futures
+    import os
+    import sys
+    import threading
+    import time
+
+    loop = asyncio.new_event_loop()
+    executor = concurrent.futures.ThreadPoolExecutor(thread_name_prefix="companion-worker")
+    loop.set_default_executor(executor)
+    try:
+        status = int(loop.run_until_complete(main_coro))
+    finally:
+        try:  # as asyncio.run does: cancel what is left, close async generators
+            pending = asyncio.all_tasks(loop)
+            for task in pending:
+                task.cancel()
+            if pending:
+                loop.run_until_complete(asyncio.gather(*pending, return_exceptions=True))
+            loop.run_until_complete(loop.shutdown_asyncgens())
+        finally:
+            loop.close()
+            executor.shutdown(wait=False, cancel_futures=True)
+    deadline = time.monotonic() + EXECUTOR_GRACE_S
+    workers = [t for t in threading.enumerate() if t.name.startswith("companion-worker")]
+    for t in workers:
+        t.join(max(0.0, deadline - time.monotonic()))
+    stuck = [t.name for t in workers if t.is_alive()]
+    if stuck:
+        log.error("a worker thread is stuck (%s): exiting without waiting for it", ", ".join(stuck))
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+    return status
 
 
 def make_source_factory(cfg: Config, link: Any) -> Any:
@@ -93,7 +137,8 @@ async def run_daemon(cfg: Config, record: str | None) -> int:
     recorder = FlightRecorder(record, cfg) if record else None
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
-    for sig in (signal.SIGTERM, signal.SIGINT):
+    # SIGABRT is systemd's WatchdogSignal: shut down as for SIGTERM (hand-back included) before its SIGKILL
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGABRT):
         loop.add_signal_handler(sig, stop.set)
     status = 1
     daemon: Any = None
