@@ -345,11 +345,18 @@ class UniqueKeyLoader(yaml.SafeLoader):
     def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
         seen: set[Any] = set()
         for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":  # `<<: *anchor`: merged by PyYAML, not a key
+                continue
             key = self.construct_object(key_node, deep=deep)
-            if key in seen:
+            try:
+                dup = key in seen
+                seen.add(key)
+            except TypeError:  # an unhashable key (a list or mapping): PyYAML's own error, as one line
+                raise yaml.constructor.ConstructorError(None, None, "a key must be a plain value",
+                                                        key_node.start_mark) from None
+            if dup:
                 raise yaml.constructor.ConstructorError(None, None, f"key {str(key)!r} given twice",
                                                         key_node.start_mark)
-            seen.add(key)
         return super().construct_mapping(node, deep=deep)
 
 

@@ -20,9 +20,10 @@ def _parent_writable(p: Path) -> None:
 
 
 def check_output_file(path: str | os.PathLike[str], *, force: bool = True,
-                      inputs: Iterable[str | os.PathLike[str] | None] = ()) -> Path:
-    """``path`` may be written: not a directory, not one of ``inputs``, in a writable directory, and (unless
-    ``force``) not an existing file."""
+                      inputs: Iterable[str | os.PathLike[str] | None] = (), atomic: bool = False) -> Path:
+    """``path`` may be written: not a directory, not one of ``inputs``, (unless ``force``) not an existing
+    file, and writable: itself when it exists (``/dev/null`` included), else its directory; with ``atomic``
+    (written to ``path.partial`` and renamed) always its directory."""
     p = Path(path)
     for i in inputs:
         if i is not None and Path(i).exists() and p.exists() and p.resolve() == Path(i).resolve():
@@ -31,6 +32,10 @@ def check_output_file(path: str | os.PathLike[str], *, force: bool = True,
         raise CompanionError(f"{p}: is a directory (give a file name)")
     if p.exists() and not force:
         raise CompanionError(f"{p}: already exists (use --force to overwrite)")
+    if p.exists() and not atomic:
+        if not os.access(p, os.W_OK):
+            raise CompanionError(f"{p}: not writable")
+        return p
     _parent_writable(p)
     return p
 

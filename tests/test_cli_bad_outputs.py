@@ -223,3 +223,45 @@ def test_a_garbage_schema_is_one_error_line(tmp_path: Path, capsys: pytest.Captu
         put(w, topics.depth, ros_msgs.IMAGE, ros_msgs.image_msg(f.depth_m, "32FC1", 0, "c"), 0)
     assert main(["replay", str(p)]) == 2
     assert "cannot parse its schema" in one_error_line(capsys)
+
+
+def test_yaml_merge_keys_still_work_and_a_list_key_is_one_line(tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    from companion.config import load_config
+
+    merged = tmp_path / "merged.yaml"
+    merged.write_text("guidance:\n  <<: {max_radius_m: 7.0}\n  dock_height_m: 1.0\n")
+    assert load_config(merged).guidance.max_radius_m == 7.0
+    lkey = tmp_path / "l.yaml"
+    lkey.write_text("? [1, 2]\n: x\n")
+    assert main(["config", "check", str(lkey)]) == 2
+    assert "a key must be a plain value" in one_error_line(capsys)
+
+
+def test_a_json_output_may_be_an_existing_writable_file_such_as_dev_null(tmp_path: Path) -> None:
+    from companion.outputs import check_output_file
+
+    assert check_output_file("/dev/null") == Path("/dev/null")
+    with pytest.raises(Exception, match="is a directory"):
+        check_output_file(tmp_path)
+
+
+def test_a_stuck_worker_does_not_hold_the_exit_after_an_error_either() -> None:
+    import subprocess
+    import sys
+    import time
+
+    code = (
+        "import asyncio, time\n"
+        "from companion.commands.run import _run_to_the_end\n"
+        "from companion.errors import CompanionError\n"
+        "async def main():\n"
+        "    asyncio.get_running_loop().run_in_executor(None, time.sleep, 30)\n"
+        "    await asyncio.sleep(0.1)\n"
+        "    raise CompanionError('the link went away')\n"
+        "_run_to_the_end(main())\n"
+    )
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and time.monotonic() - t0 < 20
+    assert "companion: error: the link went away" in r.stderr

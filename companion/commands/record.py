@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if cam.path and Path(cam.path).resolve() == out.resolve():
         raise RecordingError(f"{out}: the output is the recording being read")
-    check_output_file(out, force=args.force)
+    check_output_file(out, force=args.force, atomic=True)
     compress = args.compress or ("png" if cfg.record.compress_color else None)
     depth_enc = args.depth_encoding
     if depth_enc == "auto":
@@ -115,7 +115,8 @@ async def _record(src: Any, out: Path, topics: FrameTopics, *, frames: int | Non
             raise
     except CompanionError as err:
         # the source failed part way: the writer finished a shorter recording; the one error line says so
-        if n > 0 and out.exists():
+        partial = out.with_name(out.name + ".partial")  # left only when the writer itself failed
+        if n > 0 and out.exists() and not partial.exists():
             raise type(err)(f"{err} ({out} keeps the {n} frames before it)") from err
         raise
     return n, first_t, last_t, shape

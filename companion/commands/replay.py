@@ -190,7 +190,7 @@ def run(args: argparse.Namespace) -> int:
         raise CompanionError(f"--frames: expected a positive count, got {args.frames}")
     # every output checked before any work: nothing is written when one of them cannot be
     if args.out:
-        check_output_file(args.out, force=args.force, inputs=(path,))
+        check_output_file(args.out, force=args.force, inputs=(path,), atomic=True)
     if args.json:
         check_output_file(args.json, inputs=(path,))
     if args.report:

@@ -41,7 +41,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.record is not None:
         from companion.outputs import check_output_file
 
-        check_output_file(args.record, force=args.force, inputs=(cfg.camera.path,))
+        check_output_file(args.record, force=args.force, inputs=(cfg.camera.path,), atomic=True)
     if args.log_level is None:
         logging.getLogger().setLevel(getattr(logging, cfg.log_level.upper()))
     return _run_to_the_end(run_daemon(cfg, args.record))
@@ -64,8 +64,12 @@ def _run_to_the_end(main_coro: Any) -> int:
     loop = asyncio.new_event_loop()
     executor = concurrent.futures.ThreadPoolExecutor(thread_name_prefix="companion-worker")
     loop.set_default_executor(executor)
+    failure: BaseException | None = None
+    status = 1
     try:
         status = int(loop.run_until_complete(main_coro))
+    except BaseException as err:  # reported below, after the worker threads had their chance to finish
+        failure = err
     finally:
         try:  # as asyncio.run does: cancel what is left, close async generators
             pending = asyncio.all_tasks(loop)
@@ -84,10 +88,23 @@ def _run_to_the_end(main_coro: Any) -> int:
     stuck = [t.name for t in workers if t.is_alive()]
     if stuck:
         log.error("a worker thread is stuck (%s): exiting without waiting for it", ", ".join(stuck))
+        if failure is not None:  # what the CLI would have printed, since it will not get the chance
+            from companion.errors import CompanionError
+
+            if isinstance(failure, CompanionError):
+                print(f"companion: error: {failure}", file=sys.stderr)
+                status = 2
+            else:
+                import traceback
+
+                traceback.print_exception(failure)
+                status = 1
         logging.shutdown()
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(status)
+    if failure is not None:
+        raise failure
     return status
 
 
@@ -164,7 +181,7 @@ async def run_daemon(cfg: Config, record: str | None) -> int:
                 ready_task.cancel()
     finally:
         if recorder is not None:
-            if daemon is not None and daemon.stats.frames > 0:
+            if daemon is not None and daemon.stats.ticks > 0:  # it ran (a dead camera's flight included)
                 path = recorder.close()
                 log.info("recording written to %s", Path(path))
             else:  # start-up failed: leave whatever was at that path alone
