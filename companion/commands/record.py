@@ -117,6 +117,7 @@ async def _record(src: Any, out: Path, topics: FrameTopics, *, frames: int | Non
         # the source failed part way: the writer finished a shorter recording; the one error line says so
         partial = out.with_name(out.name + ".partial")  # left only when the writer itself failed
         if n > 0 and out.exists() and not partial.exists():
-            raise type(err)(f"{err} ({out} keeps the {n} frames before it)") from err
+            cls = RecordingError if isinstance(err, RecordingError) else CompanionError
+            raise cls(f"{err} ({out} keeps the {n} frames before it)") from err
         raise
     return n, first_t, last_t, shape
