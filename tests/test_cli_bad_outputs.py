@@ -244,24 +244,3 @@ def test_a_json_output_may_be_an_existing_writable_file_such_as_dev_null(tmp_pat
     assert check_output_file("/dev/null") == Path("/dev/null")
     with pytest.raises(Exception, match="is a directory"):
         check_output_file(tmp_path)
-
-
-def test_a_stuck_worker_does_not_hold_the_exit_after_an_error_either() -> None:
-    import subprocess
-    import sys
-    import time
-
-    code = (
-        "import asyncio, time\n"
-        "from companion.commands.run import _run_to_the_end\n"
-        "from companion.errors import CompanionError\n"
-        "async def main():\n"
-        "    asyncio.get_running_loop().run_in_executor(None, time.sleep, 30)\n"
-        "    await asyncio.sleep(0.1)\n"
-        "    raise CompanionError('the link went away')\n"
-        "_run_to_the_end(main())\n"
-    )
-    t0 = time.monotonic()
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and time.monotonic() - t0 < 20
-    assert "companion: error: the link went away" in r.stderr

@@ -7,6 +7,8 @@ import dataclasses
 import logging
 import time
 
+import pytest
+
 from companion.camera.synthetic import SyntheticSource
 from companion.config import Config
 from companion.daemon import Daemon
@@ -201,21 +203,27 @@ def test_the_watchdog_is_withheld_only_for_what_a_restart_fixes():
         assert watchdog_problem(now, ok, cam_gone, stuck, state) is None
 
 
-def test_a_worker_thread_stuck_after_shutdown_does_not_hold_the_exit():
+@pytest.mark.parametrize(("end", "rc", "said"), [
+    ("return 3", 3, "worker thread is stuck"),
+    ("raise CompanionError('the link went away')", 2, "companion: error: the link went away"),
+])
+def test_a_worker_thread_stuck_after_shutdown_does_not_hold_the_exit(end, rc, said):
+    """After a normal end or an error: the daemon's own work is done, a hung driver call is left behind."""
     import subprocess
     import sys
 
     code = (
         "import asyncio, time\n"
         "from companion.commands.run import _run_to_the_end\n"
+        "from companion.errors import CompanionError\n"
         "async def main():\n"
         "    asyncio.get_running_loop().run_in_executor(None, time.sleep, 30)  # a hung driver call\n"
         "    await asyncio.sleep(0.1)\n"
-        "    return 3\n"
+        f"    {end}\n"
         "_run_to_the_end(main())\n"
-        "raise SystemExit(0)  # not reached: os._exit(3)\n"
+        "raise SystemExit(0)  # not reached: os._exit\n"
     )
     t0 = time.monotonic()
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 3 and time.monotonic() - t0 < 20
-    assert "worker thread is stuck" in r.stdout + r.stderr
+    assert r.returncode == rc and time.monotonic() - t0 < 20
+    assert said in r.stdout + r.stderr
