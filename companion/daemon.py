@@ -455,10 +455,8 @@ class Daemon:
         if state is not ApproachState.IDLE:
             log.info("stopping: ending the approach (%s) and asking PX4 to hold", state.name)
             self.link.set_approach_state(ApproachState.ABORT)
-            status = self.link.autopilot_status(self.clock())
-            if self.px4_may_follow_us(status):
-                with contextlib.suppress(Exception):
-                    await self.link.request_mode(int(MainMode.AUTO), AUTO_LOITER_SUB_MODE, timeout_s=1.0)
+            with contextlib.suppress(Exception):
+                await self._hand_back()
             with contextlib.suppress(Exception):
                 await self.link.send_statustext("companion: stopping, approach ended",
                                                 int(MavSeverity.WARNING))

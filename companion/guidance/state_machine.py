@@ -240,9 +240,9 @@ def _common_exit(state: ApproachState, inputs: GuidanceInputs, now_ns: int,
     """Exits shared by every active state, in priority order."""
     ap = inputs.autopilot
     ap_fresh = _autopilot_problem(ap, now_ns, cfg) is None
+    seen = inputs.offboard_reached and not inputs.offboard_acked_only  # a heartbeat has shown OFFBOARD
     if ap_fresh and ap is not None:
         mode = ap.mode_name or str(ap.main_mode)
-        seen = inputs.offboard_reached and not inputs.offboard_acked_only  # a heartbeat showed OFFBOARD
         if seen and not ap.offboard:
             return Transition(ApproachState.IDLE, f"autopilot left OFFBOARD (now {mode}): approach ended, "
                                                   "re-arm to start again")
@@ -256,7 +256,6 @@ def _common_exit(state: ApproachState, inputs: GuidanceInputs, now_ns: int,
                                                       "approach ended")
     if not inputs.offboard_reached and inputs.offboard_denied:
         return Transition(ApproachState.IDLE, "autopilot denied OFFBOARD: approach ended")
-    seen = inputs.offboard_reached and not inputs.offboard_acked_only  # a heartbeat has shown OFFBOARD
     if (not seen and inputs.t_offboard_requested_ns is not None
             and _age_s(now_ns, inputs.t_offboard_requested_ns) > cfg.offboard_accept_timeout_s):
         return Transition(ApproachState.IDLE, f"autopilot did not enter OFFBOARD within "
