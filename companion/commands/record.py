@@ -56,9 +56,7 @@ def run(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration: expected a positive number of seconds, got {args.duration}")
     out = Path(args.out)
-    if cam.path and Path(cam.path).resolve() == out.resolve():
-        raise RecordingError(f"{out}: the output is the recording being read")
-    check_output_file(out, force=args.force, atomic=True)
+    check_output_file(out, force=args.force, atomic=True, inputs=(cam.path,))
     compress = args.compress or ("png" if cfg.record.compress_color else None)
     depth_enc = args.depth_encoding
     if depth_enc == "auto":
