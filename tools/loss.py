@@ -196,4 +196,4 @@ class OBBLoss:
         dfl_l = dfl_l / tsum
         loss = (self.box_gain * box_l + self.cls_gain * cls_l + self.dfl_gain * dfl_l) * bsz
         del dist
-        return loss, {"box": float(box_l), "cls": float(cls_l), "dfl": float(dfl_l)}
+        return loss, {"box": float(box_l.detach()), "cls": float(cls_l.detach()), "dfl": float(dfl_l.detach())}
