@@ -305,7 +305,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         opt.step()
         ema.update(model)
         it += 1
-        for k, v in {"loss": float(loss) / args.batch, **parts}.items():
+        for k, v in {"loss": float(loss.detach()) / args.batch, **parts}.items():
             hist[k] = 0.98 * hist.get(k, v) + 0.02 * v
         now = time.time()
         if it % args.log_every == 0:
