@@ -15,6 +15,7 @@ from companion.evaluation.detector_eval import (
     average_precision,
     average_precision_coco,
     evaluate,
+    fog_from_meta,
     load_labelled_dir,
     match_image,
     touches_border,
@@ -117,6 +118,14 @@ def test_unlabelled_sleeves_come_from_the_meta_of_a_frame() -> None:
     assert unlabelled_from_meta({}) == ()
 
 
+def test_fog_visibility_comes_from_the_meta_of_a_frame() -> None:
+    assert fog_from_meta({"fog_visibility_m": None}) == math.inf  # the generator writes null for clear air
+    assert fog_from_meta({"fog_visibility_m": 35.5}) == 35.5
+    assert fog_from_meta({}) is None  # not a synthetic frame: no split
+    with pytest.raises(ValueError, match="fog_visibility_m"):
+        fog_from_meta({"fog_visibility_m": -3})
+
+
 @pytest.fixture(scope="module")
 def small_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("eval") / "set"
@@ -136,6 +145,12 @@ def test_the_command_writes_the_json_on_a_labelled_set(small_set: Path, tmp_path
         assert 0.0 <= d[k] <= 1.0 or (k == "recall" and n_labels == 0)
     pos = d["recall_by_position"]
     assert pos["border"]["n_truth"] + pos["interior"]["n_truth"] == n_labels
+    # the split by visibility covers every image of a generated set, each in the bin its meta names
+    vis = d["by_visibility"]
+    assert sum(v["n_images"] for v in vis.values()) == 6
+    fogs = [json.loads(p.read_text())["fog_visibility_m"] for p in (small_set / "meta").glob("*.json")]
+    assert vis.get("clear", {}).get("n_images", 0) == sum(1 for f in fogs if f is None)
+    assert vis.get("fog, visibility < 40 m", {}).get("n_images", 0) == sum(1 for f in fogs if f and f < 40)
     assert "mAP@0.5" in capsys.readouterr().out
 
 
@@ -177,6 +192,10 @@ def test_the_command_names_a_malformed_meta_file(small_set: Path, tmp_path: Path
     (bad / "images" / first.name).write_bytes(first.read_bytes())
     (bad / "labels" / f"{first.stem}.txt").write_text("")
     (bad / "meta" / f"{first.stem}.json").write_text("{not json")
+    assert main(["eval", "detector", "--data", str(bad)]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{first.stem}.json" in err[0]
+    (bad / "meta" / f"{first.stem}.json").write_text('{"distance_m": 3.0, "fog_visibility_m": "thick"}')
     assert main(["eval", "detector", "--data", str(bad)]) != 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"{first.stem}.json" in err[0]

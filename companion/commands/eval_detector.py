@@ -74,6 +74,9 @@ def _run(args: argparse.Namespace) -> int:
     by: dict[str, Any] = d.get("by_distance") or {}  # type: ignore[assignment]
     for k, v in by.items():
         print(f"  {k}: {v['n_truth']} sleeves, recall {v['recall']:.3f}, mAP@0.5 {v['map50']:.3f}")
+    vis: dict[str, Any] = d.get("by_visibility") or {}  # type: ignore[assignment]
+    for k, v in vis.items():
+        print(f"  {k}: {v['n_truth']} sleeves, recall {v['recall']:.3f}, mAP@0.5 {v['map50']:.3f}")
     pos: dict[str, Any] = d.get("recall_by_position") or {}  # type: ignore[assignment]
     for k, v in pos.items():
         print(f"  {k} (border: the box reaches within 2 px of the image edge): {v['n_truth']} sleeves, "

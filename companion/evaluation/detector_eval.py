@@ -14,6 +14,7 @@ is dropped instead of counted as a false positive. The plain figures stay the he
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
@@ -33,6 +34,7 @@ __all__ = [
     "average_precision_coco",
     "evaluate",
     "evaluate_detector",
+    "fog_from_meta",
     "load_labelled_dir",
     "match_image",
     "synthetic_held_out",
@@ -226,6 +228,31 @@ class EvalSample:
     truths: tuple[OrientedBox, ...]
     distance_m: float | None = None
     unlabelled: tuple[OrientedBox, ...] = ()  # sleeves in view but below the labelling rule
+    fog_visibility_m: float | None = None  # synthetic frames: inf for a clear scene; None: not known
+
+
+def fog_from_meta(meta: dict[str, object]) -> float | None:
+    """A synthetic frame's fog visibility: its number, inf where the meta says none (null), None if absent."""
+    if "fog_visibility_m" not in meta:
+        return None
+    v = meta["fog_visibility_m"]
+    if v is None:
+        return math.inf
+    f = float(v)  # type: ignore[arg-type]
+    if not f > 0:
+        raise ValueError(f"fog_visibility_m must be positive or null, got {v!r}")
+    return f
+
+
+VISIBILITY_BINS = ("clear", "fog, visibility >= 40 m", "fog, visibility < 40 m")
+
+
+def _visibility_bin(v: float | None) -> str | None:
+    if v is None:
+        return None
+    if math.isinf(v):
+        return VISIBILITY_BINS[0]
+    return VISIBILITY_BINS[1] if v >= 40.0 else VISIBILITY_BINS[2]
 
 
 def unlabelled_from_meta(meta: dict[str, object]) -> tuple[OrientedBox, ...]:
@@ -286,6 +313,7 @@ def load_labelled_dir(root: str, limit: int | None = None, num_classes: int = 1,
             raise CompanionError(f"{lab_path}: class {bad[0]} but the model has {num_classes} "
                                  f"class{'es' if num_classes != 1 else ''}")
         dist = None
+        fog = None
         unl: tuple[OrientedBox, ...] = ()
         mp = r / "meta" / f"{p.stem}.json"
         if mp.exists():
@@ -293,10 +321,11 @@ def load_labelled_dir(root: str, limit: int | None = None, num_classes: int = 1,
                 meta = json.loads(mp.read_text())
                 dist = float(meta.get("distance_m", float("nan")))
                 unl = unlabelled_from_meta(meta)
+                fog = fog_from_meta(meta)
             except (ValueError, TypeError, AttributeError) as err:
                 raise CompanionError(f"{mp}: not a frame meta file ({err})") from err
         truths = tuple(b for c, b in labs if c == class_id)
-        out.append(EvalSample(p.stem, np.asarray(im, dtype=np.uint8), truths, dist, unl))
+        out.append(EvalSample(p.stem, np.asarray(im, dtype=np.uint8), truths, dist, unl, fog))
     return out
 
 
@@ -310,6 +339,7 @@ def synthetic_held_out(n: int = HELD_OUT_N, seed: int = HELD_OUT_SEED) -> list[E
             f.boxes,
             float(f.meta["distance_m"]),  # type: ignore[arg-type]
             unlabelled_from_meta(f.meta),
+            fog_from_meta(f.meta),
         )
         for f in iter_frames(seed, n)
     ]
@@ -363,6 +393,21 @@ def evaluate_detector(
         }
     if by:
         extra["by_distance"] = by
+    vis: dict[str, object] = {}
+    for name in VISIBILITY_BINS:
+        idx = [i for i, s in enumerate(samples) if _visibility_bin(s.fog_visibility_m) == name]
+        if not idx:
+            continue
+        e = evaluate([dets[i] for i in idx], [truths[i] for i in idx], thr, iou_threshold)
+        vis[name] = {
+            "n_images": e.n_images,
+            "n_truth": e.n_truth,
+            "map50": e.map50,
+            "recall": e.recall,
+            "precision": e.precision,
+        }
+    if vis:
+        extra["by_visibility"] = vis
     misses = []
     pos = {"border": [0, 0], "interior": [0, 0]}  # [n_truth, found]
     for s, d in zip(samples, dets, strict=True):
