@@ -36,6 +36,7 @@ __all__ = [
     "DFL",
     "SPPF",
     "C2f",
+    "ContrastStretch",
     "ModelSpec",
     "OBBHead",
     "OBBModel",
@@ -346,6 +347,51 @@ class OBBHead(nn.Module):
         return torch.cat([dbox, cls.sigmoid(), ang], 1)
 
 
+class ContrastStretch(nn.Module):
+    """Per-image contrast stretch at the input: ``x' = mu + (x - mu) * g``.
+
+    ``mu`` is the per-channel mean and ``sigma`` the standard deviation (over all channels, about ``mu``) of
+    the central region of the input (the middle 3/4 of rows and columns, which no letterbox padding of an
+    image between 4:3 and 2.2:1 reaches); ``g = clamp(ref / sigma, 1, max_gain)``. An image with at least
+    ``ref`` contrast passes unchanged (g = 1), so a model trained without the stretch computes exactly what it
+    did on those; a low-contrast one (fog: the scene behind the line fades to one grey; over-exposure) is
+    stretched to ``ref`` around its own mean, colours kept (one gain for all channels). In the graph: a few
+    reductions and elementwise ops, no parameters.
+
+    Training feeds crops, whose statistics are not those of the whole input, so the training loop computes
+    ``stats`` on the whole (augmented) image, applies ``stretch_with`` to the crop and calls
+    ``OBBModel.forward_stretched``; ``forward`` (eval, export) does both on its own input."""
+
+    def __init__(self, ref: float, max_gain: float) -> None:
+        super().__init__()
+        self.ref, self.max_gain = float(ref), float(max_gain)
+
+    @staticmethod
+    def region(h: int, w: int) -> tuple[slice, slice]:
+        """The rows and columns of an h x w input the statistics are taken over."""
+        return slice(h // 8, h - h // 8), slice(w // 8, w - w // 8)
+
+    def stats(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, C, H, W) -> per-channel mean (B, C, 1, 1) and gain (B, 1, 1, 1)."""
+        rows, cols = self.region(int(x.shape[2]), int(x.shape[3]))
+        return self.region_stats(x[:, :, rows, cols])
+
+    def region_stats(self, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``stats`` of an input already cut to ``region``."""
+        mu = c.mean((2, 3), keepdim=True)
+        sigma = (c - mu).pow(2).mean((1, 2, 3), keepdim=True).sqrt()
+        gain = (self.ref / sigma.clamp(min=1e-6)).clamp(1.0, self.max_gain)
+        return mu, gain
+
+    @staticmethod
+    def stretch_with(x: torch.Tensor, mu: torch.Tensor, gain: torch.Tensor) -> torch.Tensor:
+        return mu + (x - mu) * gain
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        mu, gain = self.stats(x)
+        return self.stretch_with(x, mu, gain)
+
+
 @dataclass(frozen=True)
 class ModelSpec:
     """Everything needed to rebuild a model (stored in checkpoints)."""
@@ -358,6 +404,15 @@ class ModelSpec:
     reg_max: int = 16
     head_ch: int | None = None  # None: the ultralytics rule
     dfl_offset: float = 0.5
+    # input contrast stretch (``ContrastStretch``): None = off (the input goes straight to the backbone)
+    stretch_ref: float | None = None
+    stretch_max: float = 6.0
+
+    def __post_init__(self) -> None:
+        if self.stretch_ref is not None and not (self.stretch_ref > 0 and self.stretch_max >= 1):
+            raise ValueError(
+                f"stretch_ref must be > 0 and stretch_max >= 1, got {self.stretch_ref!r}, {self.stretch_max!r}"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -405,6 +460,9 @@ class OBBModel(nn.Module):
         self.n21 = blk(c512 + c1024, c1024, 3, False)  # P5 out
         self.head = OBBHead(spec.nc, (c256, c512, c1024), spec.reg_max, spec.head_ch, spec.dfl_offset)
         self.head.bias_init()
+        self.stretch = (
+            ContrastStretch(spec.stretch_ref, spec.stretch_max) if spec.stretch_ref is not None else None
+        )
         for m in self.modules():
             if isinstance(m, nn.BatchNorm2d):
                 m.eps, m.momentum = 1e-3, 0.03
@@ -421,6 +479,13 @@ class OBBModel(nn.Module):
         return [o15, o18, o21]
 
     def forward(self, x: torch.Tensor) -> Any:
+        if self.stretch is not None:
+            x = self.stretch(x)
+        return self.head(self.features(x))
+
+    def forward_stretched(self, x: torch.Tensor) -> Any:
+        """``forward`` for an input already stretched with the statistics of its whole image (training
+        crops; see ``ContrastStretch``). Without a stretch the same as ``forward``."""
         return self.head(self.features(x))
 
     @torch.no_grad()

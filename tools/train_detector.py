@@ -20,6 +20,7 @@ import math
 import sys
 import time
 from copy import deepcopy
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, cast
 
@@ -31,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from loss import OBBLoss
-from rbyolo import ModelSpec, OBBModel, count_parameters
+from rbyolo import ContrastStretch, ModelSpec, OBBModel, count_parameters
 
 from companion.dataset import read_labels
 from companion.domain import OrientedBox
@@ -121,13 +122,19 @@ def sample_batch(
     crop: int,
     pos_frac: float = 0.8,
     cut_frac: float = 0.0,
+    stretch: ContrastStretch | None = None,
 ) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """``pos_frac`` of the crops are placed on a sleeve: normally holding it whole; ``cut_frac`` of those
     anywhere overlapping its bounding box instead, so the crop edge cuts it the way the left and right input
-    edges cut a sleeve at the image border (the label becomes its visible part, or none under 25 %)."""
-    xs, ts = [], []
+    edges cut a sleeve at the image border (the label becomes its visible part, or none under 25 %).
+
+    With ``stretch`` (the model's input contrast stretch) each crop is stretched with the statistics of its
+    whole colour-jittered image, which is what the deployed model computes on its input; the colour jitter
+    then works around the whole image's mean (without ``stretch``: around the crop's)."""
+    xs, ts, src = [], [], []
     for _ in range(batch):
         i = int(rng.integers(len(imgs)))
+        src.append(i)
         im, bx = imgs[i], boxes[i]
         H, W = im.shape[:2]
         if len(bx) and rng.random() < pos_frac:
@@ -176,9 +183,37 @@ def sample_batch(
     g = torch.from_numpy(rng.uniform(0.7, 1.3, (batch, 1, 1, 1)).astype(np.float32))
     tint = torch.from_numpy(rng.uniform(0.92, 1.08, (batch, 3, 1, 1)).astype(np.float32))
     con = torch.from_numpy(rng.uniform(0.75, 1.25, (batch, 1, 1, 1)).astype(np.float32))
-    m = x.mean((1, 2, 3), keepdim=True)
-    x = ((x - m) * con + m) * g * tint
-    return x.clamp_(0, 1), ts
+    if stretch is None:
+        m = x.mean((1, 2, 3), keepdim=True)
+        x = ((x - m) * con + m) * g * tint
+        return x.clamp_(0, 1), ts
+    out = [stretched_crop(x[k : k + 1], imgs[i], con[k], g[k], tint[k], stretch) for k, i in enumerate(src)]
+    return torch.cat(out), ts
+
+
+def jitter(x: torch.Tensor, mean: float, con: torch.Tensor, gain: torch.Tensor, tint: torch.Tensor) -> torch.Tensor:
+    """The colour jitter: contrast ``con`` around ``mean``, then ``gain`` and the per-channel ``tint``,
+    clipped to [0, 1] as a camera would."""
+    return (((x - mean) * con + mean) * gain * tint).clamp(0, 1)
+
+
+def stretched_crop(
+    crop: torch.Tensor,
+    image_bgr: np.ndarray,
+    con: torch.Tensor,
+    gain: torch.Tensor,
+    tint: torch.Tensor,
+    stretch: ContrastStretch,
+) -> torch.Tensor:
+    """One (1, 3, h, w) RGB crop of the letterboxed ``image_bgr``, colour-jittered around the whole image's
+    mean and contrast-stretched with the statistics of the whole jittered image: the deployed model, given
+    the whole jittered image, stretches every pixel of it exactly so (``ContrastStretch.forward``)."""
+    mean = float(image_bgr.mean()) / 255.0
+    rows, cols = stretch.region(image_bgr.shape[0], image_bgr.shape[1])
+    region = np.ascontiguousarray(image_bgr[rows, cols, ::-1])
+    r = torch.from_numpy(region).permute(2, 0, 1)[None].float() / 255.0
+    mu, g = stretch.region_stats(jitter(r, mean, con, gain, tint))  # flips do not change them: symmetric
+    return stretch.stretch_with(jitter(crop, mean, con, gain, tint), mu, g)
 
 
 class EMA:
@@ -259,11 +294,19 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         f"{f', {len(val[0])} val images' if val else ''} in {time.time() - t0:.0f} s",
         flush=True,
     )
-    spec = ModelSpec(block=args.block, width=args.width, depth=args.depth, head_ch=args.head_ch)
+    spec = ModelSpec(
+        block=args.block,
+        width=args.width,
+        depth=args.depth,
+        head_ch=args.head_ch,
+        stretch_ref=args.stretch_ref,
+        stretch_max=args.stretch_max,
+    )
     model = OBBModel(spec).train()
-    if args.init:  # continue from a checkpoint's EMA weights (same spec required)
+    if args.init:  # continue from a checkpoint's EMA weights (same spec required, the input stretch aside)
         ck = torch.load(str(args.init), map_location="cpu", weights_only=False)
-        if ModelSpec(**ck["spec"]) != spec:
+        ck_spec = ModelSpec(**ck["spec"])
+        if replace(ck_spec, stretch_ref=spec.stretch_ref, stretch_max=spec.stretch_max) != spec:
             raise SystemExit(f"{args.init}: checkpoint spec {ck['spec']} differs from {spec}")
         model.load_state_dict(ck["ema"] if ck.get("ema") is not None else ck["model"])
         print(f"initialised from {args.init} ({ck.get('info', {}).get('iterations', '?')} iterations)", flush=True)
@@ -296,9 +339,11 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             lr *= (it + 1) / args.warmup
         for g in opt.param_groups:
             g["lr"] = lr
-        x, tg = sample_batch(rng, imgs, boxes, args.batch, args.crop, cut_frac=args.cut_frac)
+        x, tg = sample_batch(
+            rng, imgs, boxes, args.batch, args.crop, cut_frac=args.cut_frac, stretch=model.stretch
+        )
         model.train()
-        loss, parts = crit(model(x), tg)
+        loss, parts = crit(model.forward_stretched(x), tg)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
@@ -364,6 +409,10 @@ def build_argparser() -> argparse.ArgumentParser:
     ap.add_argument("--width", type=float, default=0.125)
     ap.add_argument("--depth", type=float, default=0.33)
     ap.add_argument("--head-ch", type=int, default=32)
+    ap.add_argument("--stretch-ref", type=float, default=None,
+                    help="input contrast stretch: images with less contrast (std) than this are stretched to it "
+                    "(rbyolo.ContrastStretch; default off)")
+    ap.add_argument("--stretch-max", type=float, default=6.0, help="largest gain of the input contrast stretch")
     ap.add_argument("--minutes", type=float, default=60.0, help="wall-time budget (cosine schedule over it)")
     ap.add_argument("--iters", type=int, default=0, help="iteration budget instead of --minutes")
     ap.add_argument("--batch", type=int, default=16)
