@@ -15,7 +15,7 @@ is dropped instead of counted as a false positive. The plain figures stay the he
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -377,35 +377,33 @@ def evaluate_detector(
             "recall": ig.recall,
             "fp": ig.fp,
         }
+    def split(key: Callable[[EvalSample], str | None], names: Sequence[str]) -> dict[str, object]:
+        """The figures of each named subset of the images (``key`` names an image's subset, or None)."""
+        out: dict[str, object] = {}
+        for name in names:
+            idx = [i for i, s in enumerate(samples) if key(s) == name]
+            if idx:
+                e = evaluate([dets[i] for i in idx], [truths[i] for i in idx], thr, iou_threshold)
+                out[name] = {
+                    "n_images": e.n_images,
+                    "n_truth": e.n_truth,
+                    "map50": e.map50,
+                    "recall": e.recall,
+                    "precision": e.precision,
+                }
+        return out
+
     bins = [(1.0, 3.0), (3.0, 5.0), (5.0, 6.5), (6.5, 8.01)]
-    by: dict[str, object] = {}
-    for lo, hi in bins:
-        idx = [i for i, s in enumerate(samples) if s.distance_m is not None and lo <= s.distance_m < hi]
-        if not idx:
-            continue
-        e = evaluate([dets[i] for i in idx], [truths[i] for i in idx], thr, iou_threshold)
-        by[f"{lo:g}-{min(hi, 8.0):g}m"] = {
-            "n_images": e.n_images,
-            "n_truth": e.n_truth,
-            "map50": e.map50,
-            "recall": e.recall,
-            "precision": e.precision,
-        }
+    names = [f"{lo:g}-{min(hi, 8.0):g}m" for lo, hi in bins]
+
+    def distance_bin(s: EvalSample) -> str | None:
+        d = s.distance_m
+        return next((n for n, (lo, hi) in zip(names, bins, strict=True) if d is not None and lo <= d < hi), None)
+
+    by = split(distance_bin, names)
     if by:
         extra["by_distance"] = by
-    vis: dict[str, object] = {}
-    for name in VISIBILITY_BINS:
-        idx = [i for i, s in enumerate(samples) if _visibility_bin(s.fog_visibility_m) == name]
-        if not idx:
-            continue
-        e = evaluate([dets[i] for i in idx], [truths[i] for i in idx], thr, iou_threshold)
-        vis[name] = {
-            "n_images": e.n_images,
-            "n_truth": e.n_truth,
-            "map50": e.map50,
-            "recall": e.recall,
-            "precision": e.precision,
-        }
+    vis = split(lambda s: _visibility_bin(s.fog_visibility_m), VISIBILITY_BINS)
     if vis:
         extra["by_visibility"] = vis
     misses = []
