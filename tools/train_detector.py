@@ -184,14 +184,14 @@ def sample_batch(
     tint = torch.from_numpy(rng.uniform(0.92, 1.08, (batch, 3, 1, 1)).astype(np.float32))
     con = torch.from_numpy(rng.uniform(0.75, 1.25, (batch, 1, 1, 1)).astype(np.float32))
     if stretch is None:
-        m = x.mean((1, 2, 3), keepdim=True)
-        x = ((x - m) * con + m) * g * tint
-        return x.clamp_(0, 1), ts
+        return jitter(x, x.mean((1, 2, 3), keepdim=True), con, g, tint), ts
     out = [stretched_crop(x[k : k + 1], imgs[i], con[k], g[k], tint[k], stretch) for k, i in enumerate(src)]
     return torch.cat(out), ts
 
 
-def jitter(x: torch.Tensor, mean: float, con: torch.Tensor, gain: torch.Tensor, tint: torch.Tensor) -> torch.Tensor:
+def jitter(
+    x: torch.Tensor, mean: float | torch.Tensor, con: torch.Tensor, gain: torch.Tensor, tint: torch.Tensor
+) -> torch.Tensor:
     """The colour jitter: contrast ``con`` around ``mean``, then ``gain`` and the per-channel ``tint``,
     clipped to [0, 1] as a camera would."""
     return (((x - mean) * con + mean) * gain * tint).clamp(0, 1)

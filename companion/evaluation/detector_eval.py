@@ -377,6 +377,7 @@ def evaluate_detector(
             "recall": ig.recall,
             "fp": ig.fp,
         }
+
     def split(key: Callable[[EvalSample], str | None], names: Sequence[str]) -> dict[str, object]:
         """The figures of each named subset of the images (``key`` names an image's subset, or None)."""
         out: dict[str, object] = {}
