@@ -152,3 +152,11 @@ def test_spec_validation_and_continuing_from_a_model_without_the_stretch(tmp_pat
     stretching = OBBModel(replace(spec, stretch_ref=REF))
     stretching.load_state_dict(plain.state_dict())
     assert set(stretching.state_dict()) == set(plain.state_dict())
+
+
+def test_training_refuses_a_bad_stretch_option_before_loading_any_data(tmp_path: Path) -> None:
+    args = ["--data", str(tmp_path / "no-such-set"), "--out", str(tmp_path / "run"), "--stretch-ref", "-1"]
+    with pytest.raises(SystemExit, match="--stretch-ref / --stretch-max: stretch_ref must be > 0"):
+        train_detector.main(args)
+    assert not (tmp_path / "run").exists()
+

@@ -280,6 +280,18 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
+    try:  # before the (minutes long) data loading, before anything is written:
+        # a bad option fails at once, in one line
+        spec = ModelSpec(
+            block=args.block,
+            width=args.width,
+            depth=args.depth,
+            head_ch=args.head_ch,
+            stretch_ref=args.stretch_ref,
+            stretch_max=args.stretch_max,
+        )
+    except ValueError as err:
+        raise SystemExit(f"--stretch-ref / --stretch-max: {err}") from None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
@@ -293,14 +305,6 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         f"loaded {len(imgs)} train images ({sum(len(b) for b in boxes)} boxes)"
         f"{f', {len(val[0])} val images' if val else ''} in {time.time() - t0:.0f} s",
         flush=True,
-    )
-    spec = ModelSpec(
-        block=args.block,
-        width=args.width,
-        depth=args.depth,
-        head_ch=args.head_ch,
-        stretch_ref=args.stretch_ref,
-        stretch_max=args.stretch_max,
     )
     model = OBBModel(spec).train()
     if args.init:  # continue from a checkpoint's EMA weights (same spec required, the input stretch aside)
