@@ -123,6 +123,7 @@ def sample_batch(
     pos_frac: float = 0.8,
     cut_frac: float = 0.0,
     stretch: ContrastStretch | None = None,
+    frame_p: np.ndarray | None = None,
 ) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """``pos_frac`` of the crops are placed on a sleeve: normally holding it whole; ``cut_frac`` of those
     anywhere overlapping its bounding box instead, so the crop edge cuts it the way the left and right input
@@ -130,10 +131,12 @@ def sample_batch(
 
     With ``stretch`` (the model's input contrast stretch) each crop is stretched with the statistics of its
     whole colour-jittered image, which is what the deployed model computes on its input; the colour jitter
-    then works around the whole image's mean (without ``stretch``: around the crop's)."""
+    then works around the whole image's mean (without ``stretch``: around the crop's).
+
+    ``frame_p``: each image's probability of being drawn (``frame_probabilities``); without it, uniform."""
     xs, ts, src = [], [], []
     for _ in range(batch):
-        i = int(rng.integers(len(imgs)))
+        i = int(rng.integers(len(imgs))) if frame_p is None else int(rng.choice(len(imgs), p=frame_p))
         src.append(i)
         im, bx = imgs[i], boxes[i]
         H, W = im.shape[:2]
@@ -187,6 +190,31 @@ def sample_batch(
         return jitter(x, x.mean((1, 2, 3), keepdim=True), con, g, tint), ts
     out = [stretched_crop(x[k : k + 1], imgs[i], con[k], g[k], tint[k], stretch) for k, i in enumerate(src)]
     return torch.cat(out), ts
+
+
+def read_frame_weights(path: str | Path) -> dict[str, float]:
+    """``tools/frame_weights.py``'s JSON: image stem -> sampling weight (positive, finite)."""
+    try:
+        raw = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as err:
+        raise SystemExit(f"--frame-weights {path}: cannot read a JSON object ({err})") from None
+    if not isinstance(raw, dict):
+        raise SystemExit(f"--frame-weights {path}: expected a JSON object of image name -> weight")
+    out: dict[str, float] = {}
+    for k, v in raw.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v < math.inf):
+            raise SystemExit(f"--frame-weights {path}: {k!r}: expected a positive finite weight, got {v!r}")
+        out[str(k)] = float(v)
+    return out
+
+
+def frame_probabilities(names: list[str], weights: dict[str, float], path: str = "--frame-weights") -> np.ndarray:
+    """Draw probabilities of the training images (weight 1 where not listed); a weights file naming none of
+    them is for another set: an error."""
+    if weights and not any(n in weights for n in names):
+        raise SystemExit(f"{path}: none of its {len(weights)} image names is in the training set")
+    w = np.array([weights.get(n, 1.0) for n in names], np.float64)
+    return w / w.sum()
 
 
 def jitter(
@@ -292,14 +320,17 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         )
     except ValueError as err:
         raise SystemExit(f"--stretch-ref / --stretch-max: {err}") from None
+    fw = read_frame_weights(args.frame_weights) if args.frame_weights else None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    imgs, boxes = [], []
+    imgs, boxes, names = [], [], []
     for root in args.data.split(","):  # several sets: comma-separated
-        im_, bx_, _, _ = load_split(root, limit=args.limit)
+        im_, bx_, nm_, _ = load_split(root, limit=args.limit)
         imgs += im_
         boxes += bx_
+        names += nm_
+    frame_p = frame_probabilities(names, fw, args.frame_weights) if fw is not None else None
     val = load_split(args.val, limit=args.val_limit) if args.val else None
     print(
         f"loaded {len(imgs)} train images ({sum(len(b) for b in boxes)} boxes)"
@@ -344,7 +375,8 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         for g in opt.param_groups:
             g["lr"] = lr
         x, tg = sample_batch(
-            rng, imgs, boxes, args.batch, args.crop, cut_frac=args.cut_frac, stretch=model.stretch
+            rng, imgs, boxes, args.batch, args.crop, cut_frac=args.cut_frac, stretch=model.stretch,
+            frame_p=frame_p,
         )
         model.train()
         loss, parts = crit(model.forward_stretched(x), tg)
@@ -431,6 +463,8 @@ def build_argparser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--init", default=None, help="start from this checkpoint's (EMA) weights")
     ap.add_argument("--limit", type=int, default=None, help="use only the first N training images")
+    ap.add_argument("--frame-weights", default=None,
+                    help="JSON of image name -> sampling weight (tools/frame_weights.py); default: uniform")
     ap.add_argument("--val-limit", type=int, default=150)
     ap.add_argument("--val-every-min", type=float, default=6.0)
     ap.add_argument("--save-every-min", type=float, default=3.0)

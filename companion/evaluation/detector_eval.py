@@ -15,8 +15,9 @@ is dropped instead of counted as a false positive. The plain figures stay the he
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
@@ -274,12 +275,13 @@ def load_labelled_dir(root: str, limit: int | None = None, num_classes: int = 1,
     The truths are the labels of ``class_id``; a class outside ``0 .. num_classes - 1`` is an error (labels
     made for another model). An image without a label file has no sleeve, but a directory without any label
     file is an error (the wrong directory)."""
-    import json
-    from pathlib import Path
+    return list(iter_labelled_dir(root, limit, num_classes, class_id))
 
-    import cv2
 
-    from companion.dataset import read_labels
+def iter_labelled_dir(root: str, limit: int | None = None, num_classes: int = 1,
+                      class_id: int = 0) -> Iterator[EvalSample]:
+    """``load_labelled_dir`` one sample at a time (a large set need not fit in memory); the directory is
+    checked at the call, each file when its sample is reached."""
     from companion.errors import CompanionError
 
     r = Path(root)
@@ -297,8 +299,18 @@ def load_labelled_dir(root: str, limit: int | None = None, num_classes: int = 1,
     if not any(labdir.glob("*.txt")):
         raise CompanionError(f"{root}: no label files (expected {labdir}/<image name>.txt in the ultralytics "
                              "OBB format)")
-    out = []
-    for p in paths[:limit]:
+    return _samples(r, paths[:limit], labdir, num_classes, class_id)
+
+
+def _samples(r: Path, paths: list[Path], labdir: Path, num_classes: int, class_id: int) -> Iterator[EvalSample]:
+    import json
+
+    import cv2
+
+    from companion.dataset import read_labels
+    from companion.errors import CompanionError
+
+    for p in paths:
         im = cv2.imread(str(p), cv2.IMREAD_COLOR)
         if im is None:
             raise CompanionError(f"{p}: cannot read image")
@@ -325,8 +337,7 @@ def load_labelled_dir(root: str, limit: int | None = None, num_classes: int = 1,
             except (ValueError, TypeError, AttributeError) as err:
                 raise CompanionError(f"{mp}: not a frame meta file ({err})") from err
         truths = tuple(b for c, b in labs if c == class_id)
-        out.append(EvalSample(p.stem, np.asarray(im, dtype=np.uint8), truths, dist, unl, fog))
-    return out
+        yield EvalSample(p.stem, np.asarray(im, dtype=np.uint8), truths, dist, unl, fog)
 
 
 def synthetic_held_out(n: int = HELD_OUT_N, seed: int = HELD_OUT_SEED) -> list[EvalSample]:
