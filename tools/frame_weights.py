@@ -19,28 +19,25 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from companion.domain import OrientedBox
 from companion.errors import CompanionError
-from companion.evaluation.detector_eval import EvalSample, iter_labelled_dir
-from companion.infer.rotated_iou import rotated_iou
+from companion.evaluation.detector_eval import EvalSample, boxes_array, iter_labelled_dir
+from companion.infer.rotated_iou import rotated_iou_matrix
 
 __all__ = ["frame_is_hard", "frame_weight", "is_foggy", "main"]
 
 
-def _box(b: object) -> list[float]:
-    return [b.cx_px, b.cy_px, b.length_px, b.width_px, b.angle_rad]  # type: ignore[attr-defined]
-
-
-def frame_is_hard(sample: EvalSample, dets: list[object], iou: float = 0.5) -> bool:
+def frame_is_hard(sample: EvalSample, dets: Sequence[OrientedBox], iou: float = 0.5) -> bool:
     """A missed labelled sleeve or a detection matching no sleeve (labelled or in view but unlabelled)."""
-    truths = [_box(t) for t in sample.truths]
-    known = truths + [_box(u) for u in sample.unlabelled]
-    ds = [_box(d) for d in dets]
-    missed = any(all(rotated_iou(t, d) < iou for d in ds) for t in truths)
-    false = any(all(rotated_iou(k, d) < iou for k in known) for d in ds)
+    m = rotated_iou_matrix(boxes_array(sample.truths), boxes_array(dets))  # truths x detections
+    missed = bool((m.max(axis=1, initial=0.0) < iou).any())
+    known = rotated_iou_matrix(boxes_array((*sample.truths, *sample.unlabelled)), boxes_array(dets))
+    false = bool((known.max(axis=0, initial=0.0) < iou).any())
     return missed or false
 
 
@@ -85,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         for s in iter_labelled_dir(a.data, limit=a.limit):  # one at a time: a training set needn't fit in memory
             n += 1
             n_fog_known += s.fog_visibility_m is not None
-            hard = det is not None and frame_is_hard(s, list(det.detect_image(s.color_bgr, a.score)))
+            hard = det is not None and frame_is_hard(s, det.detect_image(s.color_bgr, a.score))
             n_hard += hard
             wi = frame_weight(is_foggy(s), hard, a.fog, a.hard)
             if wi != 1.0:

@@ -46,7 +46,8 @@ __all__ = [
 F64 = npt.NDArray[np.float64]
 
 
-def _arr(boxes: Sequence[OrientedBox]) -> F64:
+def boxes_array(boxes: Sequence[OrientedBox]) -> F64:
+    """Boxes as an (N, 5) array of cx, cy, length, width, angle (the rotated-IoU layout)."""
     if not boxes:
         return np.zeros((0, 5))
     return np.array(
@@ -94,7 +95,7 @@ def match_image(
 ) -> ImageResult:
     order = sorted(range(len(dets)), key=lambda i: -dets[i].score)
     d = [dets[i] for i in order]
-    iou = rotated_iou_matrix(_arr(d), _arr(truths))
+    iou = rotated_iou_matrix(boxes_array(d), boxes_array(truths))
     used = np.zeros(len(truths), dtype=bool)
     tp, matched, ious = [], [], []
     for i in range(len(d)):
@@ -117,7 +118,7 @@ def _drop_ignored(
     if not ignore or not dets:
         return r
     d = sorted(dets, key=lambda b: -b.score)  # the order ``match_image`` reports in
-    iou = rotated_iou_matrix(_arr(d), _arr(ignore))
+    iou = rotated_iou_matrix(boxes_array(d), boxes_array(ignore))
     keep = [i for i in range(len(d)) if r.tp[i] or float(iou[i].max()) < iou_threshold]
     return ImageResult(
         tuple(r.scores[i] for i in keep),
