@@ -34,9 +34,9 @@ __all__ = ["frame_is_hard", "frame_weight", "is_foggy", "main"]
 
 def frame_is_hard(sample: EvalSample, dets: Sequence[OrientedBox], iou: float = 0.5) -> bool:
     """A missed labelled sleeve or a detection matching no sleeve (labelled or in view but unlabelled)."""
-    m = rotated_iou_matrix(boxes_array(sample.truths), boxes_array(dets))  # truths x detections
-    missed = bool((m.max(axis=1, initial=0.0) < iou).any())
+    # (labelled truths, then unlabelled sleeves) x detections, computed once
     known = rotated_iou_matrix(boxes_array((*sample.truths, *sample.unlabelled)), boxes_array(dets))
+    missed = bool((known[: len(sample.truths)].max(axis=1, initial=0.0) < iou).any())
     false = bool((known.max(axis=0, initial=0.0) < iou).any())
     return missed or false
 
