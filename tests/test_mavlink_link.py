@@ -6,6 +6,7 @@ import asyncio
 import os
 import random
 import socket
+import time
 from pathlib import Path
 
 import pytest
@@ -17,7 +18,15 @@ from companion.mavlink import MavLink
 from companion.mavlink.codec import Codec
 from companion.mavlink.commands import ApproachCommand
 from companion.mavlink.gcs import GcsClient
-from companion.mavlink.px4 import AutoSubMode, MainMode, MavCmd, MavResult
+from companion.mavlink.px4 import (
+    MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+    MAV_MODE_FLAG_SAFETY_ARMED,
+    AutoSubMode,
+    MainMode,
+    MavCmd,
+    MavResult,
+    encode_custom_mode,
+)
 from companion.mavlink.signing import signing_timestamp_now
 from companion.sim.vehicle import KinematicVehicle, Target, VehicleEndpoint
 
@@ -433,3 +442,77 @@ async def test_a_state_gets_the_attitude_sampled_with_its_position() -> None:
         s = link.vehicle_state_latest()
         assert s is not None
         assert s.yaw_rad == pytest.approx(v.truth().yaw_rad, abs=1e-6)
+
+
+@run_async
+async def test_positions_are_not_recorded_without_a_fresh_attitude() -> None:
+    """No made-up heading: no state before the first ATTITUDE_QUATERNION, none once it is stale."""
+    now = [10_000_000_000]
+    async with MavLink(MavlinkConfig(url="udpin:127.0.0.1:0", heartbeat_timeout_s=1.5),
+                       clock=lambda: now[0]) as link:
+        s, ap = raw_sender(link.local_port(), system_id=1, component_id=1)
+        with s:
+            s.send(ap.local_position_ned(100, (1.0, 2.0, -5.0), (0.0, 0.0, 0.0)))
+            assert await wait_until(lambda: link.stats.positions_without_attitude == 1)
+            assert link.vehicle_state_latest() is None
+            # its own attitude (same time_boot_ms) arrives: the waiting position is recorded with it
+            yaw_q = (0.7071067811865476, 0.0, 0.0, 0.7071067811865476)  # yaw +90 deg
+            s.send(ap.attitude_quaternion(100, yaw_q))
+            assert await wait_until(lambda: link.vehicle_state_latest() is not None)
+            st = link.vehicle_state_latest()
+            assert st is not None and st.p_ned_m == (1.0, 2.0, -5.0)
+            assert st.yaw_rad == pytest.approx(1.5707963, abs=1e-6)
+            # the attitude stream stops; positions keep coming: within the timeout they use the last attitude
+            now[0] += 1_400_000_000
+            s.send(ap.local_position_ned(1500, (1.5, 2.0, -5.0), (0.0, 0.0, 0.0)))
+            assert await wait_until(lambda: link.vehicle_state_latest().p_ned_m[0] == 1.5)  # type: ignore[union-attr]
+            # beyond it they are not recorded, so the state goes stale and guidance holds
+            now[0] += 200_000_000
+            s.send(ap.local_position_ned(1700, (2.0, 2.0, -5.0), (0.0, 0.0, 0.0)))
+            assert await wait_until(lambda: link.stats.positions_without_attitude == 2)
+            st = link.vehicle_state_latest()
+            assert st is not None and st.p_ned_m[0] == 1.5
+            # an attitude for another sample does not attach to the waiting position; the next position is used
+            s.send(ap.attitude_quaternion(1690, yaw_q))
+            s.send(ap.local_position_ned(1720, (2.5, 2.0, -5.0), (0.0, 0.0, 0.0)))
+            assert await wait_until(lambda: link.vehicle_state_latest().p_ned_m[0] == 2.5)  # type: ignore[union-attr]
+            assert len(link._history) == 3
+
+
+def _autopilot_heartbeat(ap: Codec, main_mode: int, sub_mode: int = 0) -> bytes:
+    return ap.heartbeat(2, 12, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV_MODE_FLAG_SAFETY_ARMED,
+                        encode_custom_mode(main_mode, sub_mode), 4)  # quadrotor, PX4, active
+
+
+def _set_mode_requests(s: socket.socket, codec: Codec, window_s: float) -> int:
+    """DO_SET_MODE commands received in the next ``window_s`` (our heartbeats keep arriving meanwhile)."""
+    end = time.monotonic() + window_s
+    n = 0
+    while (left := end - time.monotonic()) > 0:
+        s.settimeout(left)
+        try:
+            data = s.recv(4096)
+        except TimeoutError:
+            break
+        for f in codec.decode(data):
+            if f.msg.get_type() == "COMMAND_LONG" and f.msg.command == 176:  # MAV_CMD_DO_SET_MODE
+                n += 1
+    return n
+
+
+@run_async
+async def test_an_unacknowledged_mode_request_is_resent_but_never_after_the_pilot_switched() -> None:
+    for pilot_switches in (False, True):
+        async with MavLink.from_url("udpin:127.0.0.1:0") as link:
+            s, ap = raw_sender(link.local_port(), system_id=1, component_id=1)
+            with s:
+                s.send(_autopilot_heartbeat(ap, MainMode.POSCTL))
+                assert await wait_until(lambda: link.autopilot_status() is not None)
+                request = asyncio.create_task(link.request_mode_result(int(MainMode.OFFBOARD), 0, timeout_s=1.0))
+                first = await asyncio.to_thread(_set_mode_requests, s, ap, 0.1)  # the first send, no ACK
+                assert first == 1
+                if pilot_switches:
+                    s.send(_autopilot_heartbeat(ap, MainMode.ALTCTL))  # the pilot's mode switch
+                later = await asyncio.to_thread(_set_mode_requests, s, ap, 1.1)
+                assert await request is None  # never acknowledged
+                assert (later == 0) if pilot_switches else (later >= 2)

@@ -11,14 +11,18 @@ One object serves the daemon:
 - time: every ``t_ns`` is the injectable ``clock()`` (default ``time.monotonic_ns``) read when the datagram
   arrived; PX4's ``time_boot_ms`` is kept as ``last_time_boot_ms`` but not used for ``VehicleState.t_ns``.
   A state's attitude is the ATTITUDE_QUATERNION with the same ``time_boot_ms`` when it follows at once (as
-  the simulator sends them), else the latest one received before the position.
+  the simulator sends them), else the latest one received before the position. A position is only recorded
+  with a real attitude: before the first ATTITUDE_QUATERNION, or when the last one is older than
+  ``heartbeat_timeout_s``, positions are not recorded (``stats.positions_without_attitude``), so the vehicle
+  state goes stale and guidance holds, instead of flying on a made-up or frozen heading.
   Deadlines (command acknowledgement timeouts, heartbeat period) run on the event loop's real time.
 
 Commands (MAV_CMD_USER_1 addressed to our system and component): the command handler set with
 ``set_command_handler`` decides; the link answers COMMAND_ACK (plus STATUSTEXT with the reason when refused),
 answers protocol retries and network duplicates with the same ACK without asking again, and puts accepted
-commands into ``link.commands``. Arm is only accepted from ``gcs_system_ids``. With ``signing_key_file``, our
-frames are signed and COMMAND_LONG / COMMAND_INT without a valid signature are dropped before they reach us.
+commands into ``link.commands``. Arm and abort are only accepted from ``gcs_system_ids`` (DESIGN.md). With
+``signing_key_file``, our frames are signed and COMMAND_LONG / COMMAND_INT without a valid signature are
+dropped before they reach us.
 """
 
 from __future__ import annotations
@@ -55,6 +59,7 @@ from companion.mavlink.px4 import (
     MavState,
     MavType,
     decode_custom_mode,
+    encode_custom_mode,
     mode_name,
 )
 from companion.mavlink.signing import load_signing_key, signing_timestamp_now
@@ -120,6 +125,7 @@ class LinkStats:
     commands_received: int = 0
     command_repeats: int = 0
     commands_ignored: int = 0
+    positions_without_attitude: int = 0  # LOCAL_POSITION_NED not recorded: no fresh ATTITUDE_QUATERNION
 
 
 class _Port:
@@ -167,7 +173,9 @@ class MavLink:
         self._ports: list[_Port] = []
         self._approach_state = ApproachState.IDLE
         self._history = StateHistory(history_len)
-        self._q_ned_frd: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+        self._q_ned_frd: tuple[float, float, float, float] | None = None  # None until the first attitude
+        self._q_t_ns = 0  # when it arrived
+        self._pending: VehicleState | None = None  # the last position waiting for its attitude (same time_boot_ms)
         self._hb: tuple[int, int, int, bool] | None = None  # (t_ns, base_mode, custom_mode, armed)
         self._landed_state = 0
         self.last_time_boot_ms: int | None = None
@@ -332,12 +340,26 @@ class MavLink:
                                   resend_s: float = 0.25) -> int | None:
         """MAV_CMD_DO_SET_MODE(param1 = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 = main, param3 = sub).
 
-        Resent with an incremented confirmation every ``resend_s`` until an ACK comes or ``timeout_s`` passes.
+        Resent with an incremented confirmation every ``resend_s`` until an ACK comes or ``timeout_s`` passes,
+        but not once a heartbeat after the request shows that mode, or any other mode or arming change than the
+        one at the request (a pilot's switch is never overridden by a resend).
         Returns the final MAV_RESULT (IN_PROGRESS keeps waiting), or None when no ACK came.
         """
+        hb0 = self._hb
+        target = encode_custom_mode(main_mode, sub_mode)
+
+        def resend_ok() -> bool:
+            # A heartbeat newer than the request that shows the mode asked for, or any other change of mode or
+            # arming (the pilot took over), ends the resending: a resend must never undo a pilot's switch.
+            hb = self._hb
+            if hb is None or hb is hb0:
+                return True
+            changed = hb0 is None or hb[2] != hb0[2] or hb[3] != hb0[3]
+            return not (hb[2] == target or changed)
+
         result = await self._command_autopilot(int(MavCmd.DO_SET_MODE),
                                                (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main_mode),
-                                                float(sub_mode)), timeout_s, resend_s)
+                                                float(sub_mode)), timeout_s, resend_s, resend_ok)
         name = mode_name(main_mode, sub_mode)
         if result is None:
             log.warning("mavlink: no COMMAND_ACK for mode %s within %.1f s", name, timeout_s)
@@ -346,7 +368,7 @@ class MavLink:
         return result
 
     async def _command_autopilot(self, command: int, params: tuple[float, ...], timeout_s: float,
-                                 resend_s: float) -> int | None:
+                                 resend_s: float, resend_ok: Callable[[], bool] = lambda: True) -> int | None:
         main = self._main()
         c = self.config
         fut: asyncio.Future[int | None] = asyncio.get_running_loop().create_future()
@@ -354,21 +376,27 @@ class MavLink:
         confirmation = 0
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout_s
+
+        def send() -> None:
+            main.transport.send(main.codec.command_long(c.autopilot_system_id, c.autopilot_component_id,
+                                                        command, confirmation, params))
+
         try:
+            send()
             while True:
-                main.transport.send(main.codec.command_long(c.autopilot_system_id, c.autopilot_component_id,
-                                                            command, confirmation, params))
                 remaining = deadline - loop.time()
                 if remaining <= 0:
                     return None
                 try:
                     return await asyncio.wait_for(asyncio.shield(fut), min(resend_s, remaining))
                 except TimeoutError:
-                    if loop.time() >= deadline:
-                        return None
                     if fut.done():
                         return fut.result()
-                    confirmation += 1
+                    if loop.time() >= deadline:
+                        return None
+                    if resend_ok():  # else keep waiting for the ACK of what was sent, but send no more
+                        confirmation += 1
+                        send()
         finally:
             waiters = self._ack_waiters.get(command, [])
             if fut in waiters:
@@ -416,15 +444,33 @@ class MavLink:
             self.stats.autopilot_heartbeats += 1
         elif mtype == "LOCAL_POSITION_NED":
             self.last_time_boot_ms = self._lpn_time_boot_ms = int(msg.time_boot_ms)
-            self._history.append(VehicleState(now_ns, (float(msg.x), float(msg.y), float(msg.z)),
-                                              (float(msg.vx), float(msg.vy), float(msg.vz)), self._q_ned_frd))
+            p = (float(msg.x), float(msg.y), float(msg.z))
+            v = (float(msg.vx), float(msg.vy), float(msg.vz))
+            q = self._q_ned_frd
+            if q is None or now_ns - self._q_t_ns > c.heartbeat_timeout_s * 1e9:
+                # no attitude, or a stale one: keep the position until its own attitude arrives
+                self._pending = VehicleState(now_ns, p, v)
+                self.stats.positions_without_attitude += 1
+                if self.stats.positions_without_attitude == 1:
+                    log.warning("mavlink: LOCAL_POSITION_NED without a fresh ATTITUDE_QUATERNION: "
+                                "positions are not used until the attitude streams")
+                return
+            self._pending = None
+            self._history.append(VehicleState(now_ns, p, v, q))
         elif mtype == "ATTITUDE_QUATERNION":
             try:
                 self._q_ned_frd = quat_normalize((msg.q1, msg.q2, msg.q3, msg.q4))
             except ValueError:
                 return
+            self._q_t_ns = now_ns
+            same_sample = int(msg.time_boot_ms) == self._lpn_time_boot_ms
+            pending, self._pending = self._pending, None
+            if pending is not None:
+                if same_sample:  # the position that waited for this attitude
+                    self._history.append(dataclasses.replace(pending, q_ned_frd=self._q_ned_frd))
+                return
             last = self._history.latest()
-            if last is not None and int(msg.time_boot_ms) == self._lpn_time_boot_ms:
+            if last is not None and same_sample:
                 # the attitude sampled with the position just received (same autopilot timestamp)
                 self._history.replace_latest(dataclasses.replace(last, q_ned_frd=self._q_ned_frd))
         elif mtype == "EXTENDED_SYS_STATE":
