@@ -113,6 +113,10 @@ class GuidanceConfig:
     max_yaw_rate_dps: float = _f(30.0, 1.0, 360.0)
     final_descent_speed_mps: float = _f(0.2, 0.02, 5.0, doc="vertical speed limit of the altitude adjustment")
     offboard_warmup_s: float = _f(1.0, 0.1, 10.0, doc="stream this long before requesting OFFBOARD")
+    arm_max_speed_mps: float = _f(0.5, 0.05, 5.0, doc="arm and request OFFBOARD only in a steady hover: "
+                                  "the vehicle slower than this")
+    arm_max_drift_m: float = _f(1.0, 0.05, 10.0, doc="before OFFBOARD is requested, the vehicle moving this far "
+                                "from the arming position (pilot input) ends the approach")
     offboard_accept_timeout_s: float = _f(3.0, 0.5, 30.0, doc="give up if OFFBOARD is not entered this soon")
     brake_mps2: float = _f(0.5, 0.05, 10.0, doc="planner deceleration near a waypoint")
     brake_yaw_dps2: float = _f(90.0, 1.0, 1000.0, doc="planner yaw deceleration near a waypoint")
@@ -222,12 +226,12 @@ def _convert(value: Any, tp: Any, path: str, where: str, meta: dict[str, Any]) -
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{where}: {path}: expected an integer, got {value!r}")
-        _check_range(float(value), path, where, meta)
+        _check_range(_to_float(value, path, where), path, where, meta)
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: {path}: expected a number, got {value!r}")
-        v = float(value)
+        v = _to_float(value, path, where)
         if not math.isfinite(v):
             raise ConfigError(f"{where}: {path}: expected a finite number, got {value!r}")
         _check_range(v, path, where, meta)
@@ -240,6 +244,13 @@ def _convert(value: Any, tp: Any, path: str, where: str, meta: dict[str, Any]) -
             raise ConfigError(f"{where}: {path}: expected one of {', '.join(choices)}, got {value!r}")
         return value
     raise ConfigError(f"{where}: {path}: unsupported type {tp!r}")  # pragma: no cover - schema bug
+
+
+def _to_float(value: int | float, path: str, where: str) -> float:
+    try:
+        return float(value)
+    except OverflowError:  # an integer with hundreds of digits
+        raise ConfigError(f"{where}: {path}: number out of range ({len(str(abs(value)))} digits)") from None
 
 
 def _check_range(v: float, path: str, where: str, meta: dict[str, Any]) -> None:
@@ -318,6 +329,12 @@ def _cross_check(cfg: Config, where: str) -> None:
     if g.min_clearance_m > g.dock_height_m:
         raise ConfigError(f"{where}: guidance.min_clearance_m: expected at most dock_height_m "
                           f"({g.dock_height_m:g}), got {g.min_clearance_m:g}")
+    if g.dock_height_m + min(0.0, g.dock_point_body_m[2]) < g.min_clearance_m:
+        # a docking point above the body origin puts the body closer to the sleeve than the dock height; the
+        # envelope keeps the body min_clearance_m above it, so such a dock could never be reached
+        raise ConfigError(f"{where}: guidance.dock_point_body_m: a docking point {-g.dock_point_body_m[2]:g} m "
+                          f"above the body origin puts the body {g.dock_height_m + g.dock_point_body_m[2]:g} m "
+                          f"above the sleeve when docked, below min_clearance_m ({g.min_clearance_m:g})")
     if g.target_lost_abort_s < g.target_lost_hold_s:
         raise ConfigError(f"{where}: guidance.target_lost_abort_s: expected at least target_lost_hold_s")
     if g.offboard_accept_timeout_s <= cfg.mavlink.heartbeat_timeout_s:

@@ -6,6 +6,8 @@ import dataclasses
 import math
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from companion.config import GuidanceConfig
 from companion.domain import ApproachState, AutopilotStatus, SleeveEstimate, VehicleState
@@ -13,6 +15,7 @@ from companion.guidance.state_machine import (
     OFFBOARD_ACCEPT_TIMEOUT_S,
     GuidanceInputs,
     OperatorCommand,
+    drift_problem,
     entry_refusal,
     link_problem,
     next_state,
@@ -179,6 +182,7 @@ def test_an_abort_before_offboard_was_reached_goes_to_idle_not_abort(state: Appr
         ({"autopilot": ap(now=NOW - 2 * SEC)}, "heartbeat"),
         ({"vehicle": None}, "no vehicle position"),
         ({"vehicle": vehicle(p=(math.nan, 0.0, 0.0))}, "not finite"),
+        ({"vehicle": VehicleState(NOW, ARM_P, (0.4, 0.0, 0.31))}, "moving at 0.51 m/s"),
     ],
 )
 def test_arming_is_refused_with_a_reason_when_entry_is_unsafe(change: dict[str, object], why: str) -> None:
@@ -346,3 +350,43 @@ def test_an_abort_with_offboard_requested_and_not_refused_goes_through_abort() -
     assert next_state(S.HOVER_IDENTIFY, never, NOW, CFG).state is S.IDLE
     refused = dataclasses.replace(pending, offboard_denied=True)
     assert next_state(S.HOVER_IDENTIFY, refused, NOW, CFG).state is S.IDLE
+
+
+def test_before_offboard_is_requested_a_pilot_moving_the_vehicle_ends_the_approach() -> None:
+    """HOVER_IDENTIFY streams the arming pose: OFFBOARD engaged after the pilot moved would pull it back."""
+    start = GuidanceInputs(t_state_entered_ns=NOW - SEC // 2, autopilot=ap(mode=POSCTL), vehicle=vehicle(),
+                           arm_p_ned_m=ARM_P, arm_mode=(POSCTL, 0), t_last_frame_ns=NOW)
+    assert next_state(S.HOVER_IDENTIFY, start, NOW, CFG).state is S.HOVER_IDENTIFY
+    edge = (ARM_P[0] + CFG.arm_max_drift_m, ARM_P[1], ARM_P[2])
+    assert drift_problem(dataclasses.replace(start, vehicle=vehicle(p=edge)), CFG) is None  # exactly at the limit
+    moved = dataclasses.replace(start, vehicle=vehicle(p=(ARM_P[0] + 1.2, ARM_P[1], ARM_P[2])))
+    tr = next_state(S.HOVER_IDENTIFY, moved, NOW, CFG)
+    assert tr.state is S.IDLE and "moved 1.20 m from the arming position" in tr.reason
+    warm = NOW + round(CFG.offboard_warmup_s * SEC)
+    far = (ARM_P[0] + 1.2, ARM_P[1], ARM_P[2])
+    later = dataclasses.replace(moved, autopilot=ap(now=warm, mode=POSCTL), vehicle=vehicle(now=warm, p=far))
+    assert not should_request_offboard(S.HOVER_IDENTIFY, later, warm, CFG)
+    flying = dataclasses.replace(start, vehicle=VehicleState(NOW, ARM_P, (0.0, 0.6, 0.0)))
+    tr = next_state(S.HOVER_IDENTIFY, flying, NOW, CFG)
+    assert tr.state is S.IDLE and "moving at 0.60 m/s before OFFBOARD" in tr.reason
+    # once OFFBOARD is requested, guidance is flying: movement is the approach, not the pilot
+    requested = dataclasses.replace(moved, t_offboard_requested_ns=NOW - SEC // 4)
+    assert next_state(S.HOVER_IDENTIFY, requested, NOW, CFG).state is S.HOVER_IDENTIFY
+
+
+@settings(max_examples=300, deadline=None)
+@given(dx=st.floats(-3, 3), dy=st.floats(-3, 3), dz=st.floats(-3, 3),
+       v=st.tuples(st.floats(-2, 2), st.floats(-2, 2), st.floats(-2, 2)),
+       t_s=st.floats(0.0, 5.0))
+def test_offboard_is_never_requested_away_from_the_arming_pose_or_while_moving(
+        dx: float, dy: float, dz: float, v: tuple[float, float, float], t_s: float) -> None:
+    now = NOW + round(t_s * SEC)
+    p = (ARM_P[0] + dx, ARM_P[1] + dy, ARM_P[2] + dz)
+    inputs = GuidanceInputs(t_state_entered_ns=NOW, autopilot=ap(now=now, mode=POSCTL),
+                            vehicle=VehicleState(now, p, v), arm_p_ned_m=ARM_P, arm_mode=(POSCTL, 0),
+                            t_last_frame_ns=now)
+    steady = math.dist(p, ARM_P) <= CFG.arm_max_drift_m and math.hypot(*v) <= CFG.arm_max_speed_mps
+    if should_request_offboard(S.HOVER_IDENTIFY, inputs, now, CFG):
+        assert steady
+    tr = next_state(S.HOVER_IDENTIFY, inputs, now, CFG)
+    assert (tr.state is S.HOVER_IDENTIFY) == steady

@@ -49,6 +49,8 @@ guidance:
   max_yaw_rate_dps: 30.0
   final_descent_speed_mps: 0.2
   offboard_warmup_s: 1.0
+  arm_max_speed_mps: 0.5
+  arm_max_drift_m: 1.0
   offboard_accept_timeout_s: 3.0
   brake_mps2: 0.5
   brake_yaw_dps2: 90.0

@@ -19,7 +19,10 @@ except the target-lost abort, which fires once the loss has lasted ``target_lost
 An abort goes to ABORT (climb clear, hold, hand back) once OFFBOARD was reached *or requested* (PX4 may be
 in OFFBOARD before its 1 Hz heartbeat says so); only when OFFBOARD was never requested, or was refused,
 does it go straight to IDLE: we were never in control, so there is nothing to climb and the stream stops.
-The approach may be armed only while PX4 holds position itself (POSCTL or AUTO_LOITER, ``ARMABLE_MODES``).
+The approach may be armed only while PX4 holds position itself (POSCTL or AUTO_LOITER, ``ARMABLE_MODES``)
+and the vehicle hovers (slower than ``arm_max_speed_mps``); until OFFBOARD is requested it must stay within
+``arm_max_drift_m`` of the arming position at that speed (``drift_problem``), else the approach ends: the
+arming pose streamed in HOVER_IDENTIFY must never pull the vehicle back against the pilot.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ __all__ = [
     "GuidanceInputs",
     "OperatorCommand",
     "Transition",
+    "drift_problem",
     "entry_refusal",
     "estimate_is_finite",
     "link_problem",
@@ -212,6 +216,29 @@ def entry_refusal(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> s
         return f"vehicle not in air (landed state {ap.landed_state})"
     if (ap.main_mode, ap.sub_mode) not in ARMABLE_MODES:
         return f"autopilot in {ap.mode_name or ap.main_mode}, not POSCTL or AUTO_LOITER"
+    v = inputs.vehicle
+    assert v is not None  # link_problem checked it
+    speed = math.hypot(*v.v_ned_mps)
+    if speed > cfg.arm_max_speed_mps:
+        return f"vehicle moving at {speed:.2f} m/s (arm in a steady hover, below {cfg.arm_max_speed_mps:g} m/s)"
+    return None
+
+
+def drift_problem(inputs: GuidanceInputs, cfg: GuidanceConfig) -> str | None:
+    """Before OFFBOARD: why the vehicle is no longer the steady hover the approach was armed in, or None.
+
+    HOVER_IDENTIFY streams the arming pose; OFFBOARD engaged far from it, or while the pilot flies, would
+    pull the vehicle back against the pilot. A vehicle without a finite state is left to ``link_problem``.
+    """
+    v, arm = inputs.vehicle, inputs.arm_p_ned_m
+    if v is None or arm is None or not vehicle_is_finite(v):
+        return None
+    drift_m = math.dist(v.p_ned_m, arm)
+    if drift_m > cfg.arm_max_drift_m:
+        return f"vehicle moved {drift_m:.2f} m from the arming position before OFFBOARD"
+    speed = math.hypot(*v.v_ned_mps)
+    if speed > cfg.arm_max_speed_mps:
+        return f"vehicle moving at {speed:.2f} m/s before OFFBOARD"
     return None
 
 
@@ -221,7 +248,7 @@ def should_request_offboard(state: ApproachState, inputs: GuidanceInputs, now_ns
     return (state is ApproachState.HOVER_IDENTIFY and not inputs.offboard_reached
             and inputs.t_offboard_requested_ns is None
             and _age_s(now_ns, inputs.t_state_entered_ns) >= cfg.offboard_warmup_s
-            and link_problem(inputs, now_ns, cfg) is None)
+            and link_problem(inputs, now_ns, cfg) is None and drift_problem(inputs, cfg) is None)
 
 
 def _maybe_in_offboard(inputs: GuidanceInputs) -> bool:
@@ -300,6 +327,10 @@ def next_state(state: ApproachState, inputs: GuidanceInputs, now_ns: int, cfg: G
                 return Transition(ApproachState.IDLE, f"arm refused: {refusal}")
             return Transition(ApproachState.HOVER_IDENTIFY, "approach armed: hovering to identify the sleeve")
         case ApproachState.HOVER_IDENTIFY:
+            if not inputs.offboard_reached and inputs.t_offboard_requested_ns is None:
+                drift = drift_problem(inputs, cfg)
+                if drift is not None:
+                    return Transition(ApproachState.IDLE, f"{drift} (pilot input?): approach ended")
             waited = _age_s(now_ns, inputs.t_state_entered_ns)
             problem = target_problem(inputs, now_ns, cfg)
             ap = inputs.autopilot
