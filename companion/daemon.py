@@ -78,7 +78,7 @@ class DaemonStats:
     states: list[tuple[int, str, str]] = field(default_factory=list)  # (t_ns, state, reason)
 
     def keep_last(self, n: int = 3000) -> None:
-        for name in ("infer_ms", "tick_times_s", "frame_to_setpoint_ms", "capture_to_setpoint_ms"):
+        for name in ("infer_ms", "tick_times_s", "frame_to_setpoint_ms", "capture_to_setpoint_ms", "states"):
             v = getattr(self, name)
             if len(v) > n:
                 del v[: len(v) - n]

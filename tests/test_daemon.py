@@ -11,7 +11,7 @@ import pytest
 
 from companion.camera.synthetic import SyntheticSource
 from companion.config import Config
-from companion.daemon import Daemon
+from companion.daemon import Daemon, DaemonStats
 from companion.domain import ApproachState, OrientedBox, RGBDFrame
 from companion.guidance import Guidance
 from companion.mavlink.gcs import GcsClient
@@ -227,3 +227,13 @@ def test_a_worker_thread_stuck_after_shutdown_does_not_hold_the_exit(end, rc, sa
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == rc and time.monotonic() - t0 < 20
     assert said in r.stdout + r.stderr
+
+
+def test_the_daemon_statistics_stay_bounded_however_long_it_runs() -> None:
+    st = DaemonStats()
+    for i in range(50):
+        st.infer_ms.append(float(i))
+        st.states.append((i, "HOLD", "r"))
+    st.keep_last(10)
+    assert st.infer_ms == [float(i) for i in range(40, 50)]
+    assert [t for t, *_ in st.states] == list(range(40, 50))
