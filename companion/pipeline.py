@@ -45,7 +45,8 @@ class Perception:
 
     def process(self, frame: RGBDFrame, vehicle: VehicleState | None,
                 now_ns: Callable[[], int] | None = None) -> PerceptionResult:
-        """Detect, refine the best boxes until one gives a plausible observation, and track it.
+        """Detect, refine the best boxes until one gives a plausible observation of the tracked sleeve (before
+        a sleeve is tracked: any plausible one), and track it.
 
         Without a vehicle state for the frame's time there is no NED observation (never guessed).
         """
@@ -54,10 +55,20 @@ class Perception:
         t1 = time.perf_counter()
         obs: SleeveObservation | None = None
         if vehicle is not None:
+            # Once a sleeve is tracked, the best-scoring box that is *that* sleeve wins over a higher-scoring
+            # other one (a second sleeve on a bundle conductor, a steady false positive): the tracker must
+            # keep seeing its sleeve, not only the distractor. With none of them the tracked sleeve, the
+            # best-scoring plausible one goes to the tracker (rejected, it counts toward a re-initialisation).
+            tracking = self.tracker.state.initialized
             for box in boxes[: self.max_boxes_tried]:
-                obs = observe(frame, box, vehicle, self.cfg)
-                if obs is not None:
+                o = observe(frame, box, vehicle, self.cfg)
+                if o is None:
+                    continue
+                if not tracking or self.tracker.gates(o):
+                    obs = o
                     break
+                if obs is None:
+                    obs = o
         accepted = self.tracker.update(obs) if obs is not None else False
         t2 = time.perf_counter()
         estimate = self.tracker.estimate(frame.t_ns)

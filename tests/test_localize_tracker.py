@@ -131,3 +131,40 @@ def test_far_and_unrefined_observations_weigh_less() -> None:
     far, _ = measurement_sigma(obs(0, (0, 0, 0), 0, distance_m=5.0), CFG)
     coarse, _ = measurement_sigma(obs(0, (0, 0, 0), 0, distance_m=1.5, refined=False), CFG)
     assert far > 4 * near and coarse == pytest.approx(3 * near)
+
+
+def test_a_reinitialised_filter_is_confident_only_after_fresh_gated_observations() -> None:
+    """The rejected group that re-seeds the filter was never gated against a filter: it counts as the
+    consensus minimum, not as up to 12 accepted observations."""
+    rng = np.random.default_rng(7)
+    tr = SleeveTracker(CFG)
+    for o in noisy_stream(rng, 20, (0.0, 0.0, -10.0), 0.0):
+        tr.update(o)
+    other = list(noisy_stream(rng, CFG.tracker_reset_after_rejects + 10, (0.0, 0.45, -10.0), 0.0, t0=2.0))
+    k = CFG.tracker_reset_after_rejects
+    for o in other[:k]:
+        tr.update(o)
+    est = tr.estimate(other[k - 1].t_ns)
+    assert est is not None and est.p_ned_m[1] == pytest.approx(0.45, abs=0.05)  # re-seeded on the new one
+    need = min(3, CFG.tracker_min_observations)
+    assert est.n_observations == need and not est.confident
+    fresh = CFG.tracker_min_observations - need
+    for o in other[k:k + fresh - 1]:
+        assert tr.update(o)
+    assert not tr.estimate(other[k + fresh - 2].t_ns).confident  # type: ignore[union-attr]
+    assert tr.update(other[k + fresh - 1])
+    assert tr.estimate(other[k + fresh - 1].t_ns).confident  # type: ignore[union-attr]
+
+
+def test_gates_tells_the_tracked_sleeve_from_another_without_changing_the_state() -> None:
+    rng = np.random.default_rng(8)
+    tr = SleeveTracker(CFG)
+    a = obs(0.0, (0.0, 0.0, -10.0), 0.0)
+    assert not tr.gates(a)  # nothing tracked yet
+    for o in noisy_stream(rng, 20, (0.0, 0.0, -10.0), 0.0):
+        tr.update(o)
+    before = tr.state
+    assert tr.gates(obs(1.1, (0.005, 0.0, -10.0), 0.0))
+    assert not tr.gates(obs(1.1, (0.0, 0.45, -10.0), 0.0))
+    assert not tr.gates(obs(1.1, (0.0, 0.0, -10.0), math.radians(40)))
+    assert tr.state == before

@@ -14,7 +14,10 @@ Gating: an observation whose Mahalanobis distance exceeds ``tracker_gate_sigma``
 rejected. (Re-)initialisation is by consensus: observations are held until
 ``min(3, tracker_min_observations)`` of them agree within the gate, then fused; after
 ``tracker_reset_after_rejects`` consecutive rejections the filter restarts from the rejected observations, if
-they agree among themselves (the sleeve was mistaken, or the vehicle's position estimate jumped).
+they agree among themselves (the sleeve was mistaken, or the vehicle's position estimate jumped). A fresh
+state counts its founding group as ``min(3, tracker_min_observations)`` observations, so it reaches
+``tracker_min_observations`` (confidence) only with gated observations after it. ``tracker_gates`` tells
+the pipeline which of a frame's candidate boxes is the sleeve being tracked.
 
 ``tracker_step`` and ``estimate_of`` are pure functions of a frozen ``TrackerState``; ``SleeveTracker`` is the
 thin object that holds the state for the pipeline.
@@ -31,7 +34,7 @@ from companion.config import LocalizationConfig
 from companion.domain import SleeveEstimate, SleeveObservation, Vec3
 from companion.geometry import wrap_half_pi, wrap_pi
 
-__all__ = ["SleeveTracker", "TrackerState", "estimate_of", "measurement_sigma", "tracker_step"]
+__all__ = ["SleeveTracker", "TrackerState", "estimate_of", "measurement_sigma", "tracker_gates", "tracker_step"]
 
 _Q_POS_M2_PER_S = 0.01**2  # process noise, position variance per second
 _Q_YAW2_RAD2_PER_S = math.radians(0.4) ** 2  # process noise of the doubled yaw, per second
@@ -77,8 +80,12 @@ def _agree(a: SleeveObservation, b: SleeveObservation, cfg: LocalizationConfig) 
     return d2 <= g2 and dy2 <= g2
 
 
-def _fuse(group: list[SleeveObservation], cfg: LocalizationConfig) -> TrackerState:
-    """A fresh state from agreeing observations (inverse-variance weighted)."""
+def _fuse(group: list[SleeveObservation], need: int, cfg: LocalizationConfig) -> TrackerState:
+    """A fresh state from agreeing observations (inverse-variance weighted).
+
+    They count as ``need`` accepted observations at most: a group held while the filter rejected it was never
+    gated against a filter, so confidence (``tracker_min_observations``) needs fresh gated ones after it.
+    """
     w_p = np.array([1.0 / measurement_sigma(o, cfg)[0] ** 2 for o in group])
     w_y = np.array([1.0 / (2.0 * measurement_sigma(o, cfg)[1]) ** 2 for o in group])
     P = np.array([o.p_ned_m for o in group])
@@ -95,7 +102,7 @@ def _fuse(group: list[SleeveObservation], cfg: LocalizationConfig) -> TrackerSta
         yaw2_rad=yaw2, var_yaw2_rad2=var_y2,
         length_m=float(np.mean([o.length_m for o in sized])),
         diameter_m=float(np.mean([o.diameter_m for o in sized])),
-        n_size=len(sized), n_accepted=len(group), n_rejected_in_row=0, t_update_ns=t_last,
+        n_size=len(sized), n_accepted=min(len(group), need), n_rejected_in_row=0, t_update_ns=t_last,
         t_last_observation_ns=t_last, pending=(),
     )
 
@@ -110,6 +117,37 @@ def _consensus(pending: tuple[SleeveObservation, ...], need: int, cfg: Localizat
     return best if len(best) >= need else None
 
 
+@dataclass(frozen=True)
+class _Innovation:
+    var_p: tuple[float, ...]  # predicted position variances
+    var_y2: float  # predicted doubled-yaw variance
+    nu: list[float]  # position innovation
+    S: list[float]  # its variances
+    nu_y: float  # doubled-yaw innovation (wrapped)
+    S_y: float
+    gated: bool  # within tracker_gate_sigma in position and in yaw
+
+
+def _innovation(state: TrackerState, obs: SleeveObservation, cfg: LocalizationConfig) -> _Innovation:
+    # predict: a static target with a little process noise
+    dt_s = max(0.0, (obs.t_ns - state.t_update_ns) * 1e-9)
+    var_p = tuple(v + _Q_POS_M2_PER_S * dt_s for v in state.var_p_m2)
+    var_y2 = state.var_yaw2_rad2 + _Q_YAW2_RAD2_PER_S * dt_s
+    s_p, s_y = measurement_sigma(obs, cfg)
+    nu = [z - x for z, x in zip(obs.p_ned_m, state.p_ned_m, strict=True)]
+    S = [v + s_p * s_p for v in var_p]
+    d2 = sum(n * n / s for n, s in zip(nu, S, strict=True))
+    nu_y = wrap_pi(2.0 * obs.yaw_rad - state.yaw2_rad)
+    S_y = var_y2 + (2.0 * s_y) ** 2
+    g2 = cfg.tracker_gate_sigma**2
+    return _Innovation(var_p, var_y2, nu, S, nu_y, S_y, d2 <= g2 and nu_y * nu_y / S_y <= g2)
+
+
+def tracker_gates(state: TrackerState, obs: SleeveObservation, cfg: LocalizationConfig) -> bool:
+    """Would ``tracker_step`` accept ``obs`` as the sleeve being tracked? (False before initialisation.)"""
+    return state.initialized and _innovation(state, obs, cfg).gated
+
+
 def tracker_step(state: TrackerState, obs: SleeveObservation, cfg: LocalizationConfig
                  ) -> tuple[TrackerState, bool]:
     """The state after ``obs``, and whether ``obs`` was accepted."""
@@ -119,28 +157,17 @@ def tracker_step(state: TrackerState, obs: SleeveObservation, cfg: LocalizationC
         group = _consensus(pending, need, cfg)
         if group is None:
             return replace(state, pending=pending), False
-        return _fuse(group, cfg), any(o is obs for o in group)
+        return _fuse(group, need, cfg), any(o is obs for o in group)
 
-    # predict: a static target with a little process noise
-    dt_s = max(0.0, (obs.t_ns - state.t_update_ns) * 1e-9)
-    var_p = tuple(v + _Q_POS_M2_PER_S * dt_s for v in state.var_p_m2)
-    var_y2 = state.var_yaw2_rad2 + _Q_YAW2_RAD2_PER_S * dt_s
-    s_p, s_y = measurement_sigma(obs, cfg)
-    r_p = s_p * s_p
-    r_y2 = (2.0 * s_y) ** 2
-    nu = [z - x for z, x in zip(obs.p_ned_m, state.p_ned_m, strict=True)]
-    S = [v + r_p for v in var_p]
-    d2 = sum(n * n / s for n, s in zip(nu, S, strict=True))
-    nu_y = wrap_pi(2.0 * obs.yaw_rad - state.yaw2_rad)
-    S_y = var_y2 + r_y2
-    g2 = cfg.tracker_gate_sigma**2
-    if d2 > g2 or nu_y * nu_y / S_y > g2:
+    inn = _innovation(state, obs, cfg)
+    var_p, var_y2, nu, S, nu_y, S_y = inn.var_p, inn.var_y2, inn.nu, inn.S, inn.nu_y, inn.S_y
+    if not inn.gated:
         rejected = state.n_rejected_in_row + 1
         pending = (*state.pending, obs)[-_PENDING_MAX:]
         if rejected >= cfg.tracker_reset_after_rejects:
             group = _consensus(pending, need, cfg)
             if group is not None:
-                return _fuse(group, cfg), any(o is obs for o in group)
+                return _fuse(group, need, cfg), any(o is obs for o in group)
         return replace(state, n_rejected_in_row=rejected, pending=pending), False
 
     K = [v / s for v, s in zip(var_p, S, strict=True)]
@@ -193,6 +220,10 @@ class SleeveTracker:
 
     def reset(self) -> None:
         self._state = TrackerState()
+
+    def gates(self, obs: SleeveObservation) -> bool:
+        """Would ``update(obs)`` accept it as the tracked sleeve? (False before initialisation.)"""
+        return tracker_gates(self._state, obs, self.cfg)
 
     def update(self, obs: SleeveObservation) -> bool:
         """Feed one observation; True when it was accepted."""
