@@ -85,6 +85,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     except BrokenPipeError:
         return 1
+    except OSError as err:  # a write that failed midway (disk full, read-only): one line, not a traceback
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"companion: error: {where}{err.strerror or err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Iterable
 from pathlib import Path
 
 from companion.errors import CompanionError
 
-__all__ = ["check_output_dir", "check_output_file"]
+__all__ = ["check_output_dir", "check_output_file", "write_text_atomic"]
 
 
 def _parent_writable(p: Path) -> None:
@@ -56,4 +57,23 @@ def check_output_dir(path: str | os.PathLike[str]) -> Path:
         raise CompanionError(f"{p}: {q} is not a directory")
     if not os.access(q, os.W_OK | os.X_OK):
         raise CompanionError(f"{p}: cannot create it in {q}")
+    return p
+
+
+def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path.partial``, flush it to disk and rename it over ``path``: a reader sees the
+    old file or the whole new one, never a half-written one. An OS error (disk full, read-only, a missing
+    directory) is one ``CompanionError`` naming ``path``, and no ``.partial`` is left behind."""
+    p = Path(path)
+    tmp = p.with_name(p.name + ".partial")
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+    except OSError as err:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise CompanionError(f"{p}: cannot write: {err.strerror or err}") from err
     return p
