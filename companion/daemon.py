@@ -153,6 +153,8 @@ class Daemon:
         """Run until ``stop`` is set. Returns the exit status (0 clean stop, 1 guidance crash)."""
         self.link.set_command_handler(self._on_command)
         status = 0
+        # the camera gets WATCHDOG_CAMERA_S from the start for its first frame (not "no frame since boot")
+        self._last_camera_wall = time.monotonic()
         async with asyncio.TaskGroup() as tg:
             self._tg = tg
             workers = [tg.create_task(self._supervise("camera", self._camera_loop, lambda: self.stats.frames)),

@@ -29,6 +29,7 @@ import numpy as np
 import numpy.typing as npt
 
 from companion.domain import OrientedBox
+from companion.errors import CompanionError
 from companion.geometry import R_BODY_CAM_DOWN, quat_from_euler, quat_to_matrix
 from companion.sim.render import ImageEffects, Renderer, RenderResult, d455_intrinsics, random_scene
 
@@ -237,6 +238,12 @@ def iter_frames(
         yield sample_frame(seed, i, opts, cache[1])
 
 
+def _imwrite(path: Path, img: np.ndarray, params: list[int]) -> None:
+    """cv2.imwrite, but a failure (disk full, read-only) is an error naming the file, not a missing image."""
+    if not cv2.imwrite(str(path), img, params):
+        raise CompanionError(f"{path}: cannot write the image (disk full or not writable?)")
+
+
 def generate_dataset(
     out_dir: str | Path,
     n: int,
@@ -256,11 +263,11 @@ def generate_dataset(
     params = [cv2.IMWRITE_PNG_COMPRESSION, int(png_compression)]
     for fr in iter_frames(seed, n, start, opts):
         f = fr.result.frame
-        cv2.imwrite(str(dirs["images"] / f"{fr.name}.png"), f.color_bgr, params)
+        _imwrite(dirs["images"] / f"{fr.name}.png", f.color_bgr, params)
         lines = [box_to_label_line(b, f.intrinsics.width_px, f.intrinsics.height_px) for b in fr.boxes]
         (dirs["labels"] / f"{fr.name}.txt").write_text("".join(line + "\n" for line in lines))
         if write_depth:
             mm = np.clip(np.round(f.depth_m * 1000.0), 0, 65535).astype(np.uint16)
-            cv2.imwrite(str(dirs["depth"] / f"{fr.name}.png"), mm, params)
+            _imwrite(dirs["depth"] / f"{fr.name}.png", mm, params)
         (dirs["meta"] / f"{fr.name}.json").write_text(json.dumps(fr.meta))
     return out

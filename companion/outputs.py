@@ -33,7 +33,7 @@ def check_output_file(path: str | os.PathLike[str], *, force: bool = True,
         raise CompanionError(f"{p}: is a directory (give a file name)")
     if p.exists() and not force:
         raise CompanionError(f"{p}: already exists (use --force to overwrite)")
-    if p.exists() and not atomic:
+    if p.exists() and (not atomic or not p.is_file()):  # a device or a FIFO (/dev/null) is written in place
         if not os.access(p, os.W_OK):
             raise CompanionError(f"{p}: not writable")
         return p
@@ -62,9 +62,17 @@ def check_output_dir(path: str | os.PathLike[str]) -> Path:
 
 def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
     """Write ``text`` (UTF-8) to ``path.partial``, flush it to disk and rename it over ``path``: a reader sees the
-    old file or the whole new one, never a half-written one. An OS error (disk full, read-only, a missing
+    old file or the whole new one, never a half-written one (an existing non-regular file such as /dev/null is
+    written in place). An OS error (disk full, read-only, a missing
     directory) is one ``CompanionError`` naming ``path``, and no ``.partial`` is left behind."""
     p = Path(path)
+    if p.exists() and not p.is_file():  # /dev/null, /dev/stdout, a FIFO: write in place, never replace it
+        try:
+            with open(p, "w", encoding="utf-8") as f:
+                f.write(text)
+        except OSError as err:
+            raise CompanionError(f"{p}: cannot write: {err.strerror or err}") from err
+        return p
     tmp = p.with_name(p.name + ".partial")
     try:
         with open(tmp, "w", encoding="utf-8") as f:

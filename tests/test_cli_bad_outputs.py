@@ -244,3 +244,49 @@ def test_a_json_output_may_be_an_existing_writable_file_such_as_dev_null(tmp_pat
     assert check_output_file("/dev/null") == Path("/dev/null")
     with pytest.raises(Exception, match="is a directory"):
         check_output_file(tmp_path)
+
+
+def test_write_text_atomic_replaces_whole_files_and_never_a_device(tmp_path: Path) -> None:
+    from companion.errors import CompanionError
+    from companion.outputs import check_output_file, write_text_atomic
+
+    p = tmp_path / "out.json"
+    p.write_text("old")
+    write_text_atomic(p, "new")
+    assert p.read_text() == "new" and not (tmp_path / "out.json.partial").exists()
+    assert check_output_file("/dev/null", atomic=True) == Path("/dev/null")
+    write_text_atomic("/dev/null", "x")
+    assert Path("/dev/null").is_char_device()
+    with pytest.raises(CompanionError, match=r"missing/out.json: cannot write"):
+        write_text_atomic(tmp_path / "missing" / "out.json", "x")
+    if Path("/dev/full").exists():  # Linux: every write fails with ENOSPC, like a full disk
+        with pytest.raises(CompanionError, match="/dev/full: cannot write"):
+            write_text_atomic("/dev/full", "x" * 100_000)
+
+
+def test_eval_and_bench_refuse_to_write_their_json_over_their_inputs(tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    from companion.infer.detector import shipped_model_path
+
+    model = tmp_path / "m.onnx"
+    model.write_bytes(shipped_model_path().read_bytes())
+    assert main(["bench", "detector", "--model", str(model), "--runs", "1", "--json", str(model)]) == 2
+    assert "is the input being read" in capsys.readouterr().err
+    assert model.read_bytes() == shipped_model_path().read_bytes()
+    data = tmp_path / "set"
+    (data / "labels").mkdir(parents=True)
+    label = data / "labels" / "a.txt"
+    label.write_text("0 0.1 0.1 0.2 0.1 0.2 0.2 0.1 0.2\n")
+    assert main(["eval", "detector", "--data", str(data), "--json", str(label)]) == 2
+    assert "is inside the data set being read" in capsys.readouterr().err
+    assert label.read_text().startswith("0 0.1")
+    assert main(["bench", "detector", "--threads", "100000", "--runs", "1"]) == 2
+    assert "1 to 64" in capsys.readouterr().err
+
+
+def test_dataset_synth_names_an_image_it_could_not_write(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "ds"
+    (out / "images" / "s1_000000.png").mkdir(parents=True)  # where the first image must go: cv2 cannot write it
+    assert main(["dataset", "synth", "--out", str(out), "--n", "1", "--seed", "1"]) == 2
+    line = one_error_line(capsys)
+    assert "s1_000000.png: cannot write the image" in line

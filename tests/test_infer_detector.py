@@ -212,3 +212,22 @@ def test_bench_models_wants_one_spinning_value_per_model(tmp_path: Path) -> None
     p = _const_model(tmp_path / "m.onnx", [1, 3, 384, 640], _one_box_output())
     with pytest.raises(ValueError, match="2 values for 1 models"):
         bench_models([p], runs=1, warmup=0, spin_wait=[False, True])
+
+
+def test_a_model_that_loads_but_fails_at_inference_is_one_model_error(tmp_path: Path) -> None:
+    """A dynamic input and a fixed Reshape: it passes validation, and onnxruntime fails on the first frame."""
+    x = helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, "h", "w"])
+    y = helper.make_tensor_value_info("output0", TensorProto.FLOAT, [1, 6, 50])
+    shape = helper.make_node("Constant", [], ["s"], value=helper.make_tensor("sv", TensorProto.INT64, [3],
+                                                                             [1, 6, 50]))
+    r = helper.make_node("Reshape", ["images", "s"], ["output0"])
+    model = helper.make_model(helper.make_graph([shape, r], "g", [x], [y]),
+                              opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    p = tmp_path / "runfail.onnx"
+    onnx.save(model, str(p))
+    det = Detector(p, DetectorConfig())
+    with pytest.raises(ModelError) as info:
+        det.detect(_frame())
+    msg = str(info.value)
+    assert str(p) in msg and "inference failed" in msg and "\n" not in msg

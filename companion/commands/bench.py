@@ -47,14 +47,14 @@ def _run(args: argparse.Namespace) -> int:
     from companion.errors import CompanionError
     from companion.infer.bench import bench_models, spin_settings
     from companion.infer.detector import shipped_model_path
-    from companion.outputs import check_output_file
+    from companion.outputs import check_output_file, write_text_atomic
 
-    if args.runs < 1 or args.warmup < 0 or args.threads < 1:
-        raise CompanionError(f"--runs, --warmup, --threads: expected >= 1, >= 0, >= 1, got {args.runs}, "
+    if args.runs < 1 or args.warmup < 0 or not 1 <= args.threads <= 64:
+        raise CompanionError(f"--runs, --warmup, --threads: expected >= 1, >= 0, 1 to 64, got {args.runs}, "
                              f"{args.warmup}, {args.threads}")
-    if args.json:
-        check_output_file(args.json)
     models = [Path(m) for m in args.model] or [shipped_model_path()]
+    if args.json:
+        check_output_file(args.json, inputs=models, atomic=True)
     import onnxruntime as ort
 
     for m in models:
@@ -81,5 +81,5 @@ def _run(args: argparse.Namespace) -> int:
             f"input {r['input_w']}x{r['input_h']}, {r['size_mb']:.2f} MB)"
         )
     if args.json:
-        Path(args.json).write_text(json.dumps(res, indent=1))
+        write_text_atomic(args.json, json.dumps(res, indent=1))
     return 0

@@ -41,16 +41,20 @@ def _run(args: argparse.Namespace) -> int:
         synthetic_held_out,
     )
     from companion.infer.detector import Detector
-    from companion.outputs import check_output_file
+    from companion.outputs import check_output_file, write_text_atomic
 
     if args.n is not None and args.n < 1:
         raise CompanionError(f"--n: expected a positive number of images, got {args.n}")
     if not 0.0 < args.iou <= 1.0:
         raise CompanionError(f"--iou: expected a threshold in (0, 1], got {args.iou}")
-    if args.threads is not None and args.threads < 1:
-        raise CompanionError(f"--threads: expected at least 1, got {args.threads}")
+    if args.threads is not None and not 1 <= args.threads <= 64:
+        raise CompanionError(f"--threads: expected 1 to 64, got {args.threads}")
     if args.json:
-        check_output_file(args.json)
+        check_output_file(args.json, inputs=(args.model, args.config), atomic=True)
+        if args.data and Path(args.data).is_dir() and Path(args.json).resolve().is_relative_to(
+                Path(args.data).resolve()):
+            raise CompanionError(f"{args.json}: is inside the data set being read ({args.data}); "
+                                 "write the output elsewhere")
     cfg = load_config(args.config).detector if args.config else Config().detector
     if args.threads:
         cfg = replace(cfg, threads=args.threads)
@@ -87,6 +91,6 @@ def _run(args: argparse.Namespace) -> int:
               f"{ig['precision']:.4f} recall {ig['recall']:.4f} mAP@0.5 {ig['map50']:.4f} ({ig['fp']} false "
               f"positives left)")
     if args.json:
-        Path(args.json).write_text(json.dumps(d, indent=1))
+        write_text_atomic(args.json, json.dumps(d, indent=1))
         print(f"wrote {args.json}", file=sys.stdout)
     return 0

@@ -204,7 +204,12 @@ class Detector:
 
     def raw(self, x: np.ndarray) -> np.ndarray:
         """Run the network on a preprocessed (1, 3, H, W) batch; returns (1, 4 + nc + 1, N)."""
-        y = self.session.run([self.output_name], {self.input_name: x})[0]
+        try:
+            y = self.session.run([self.output_name], {self.input_name: x})[0]
+        except Exception as err:  # onnxruntime's own exception types (Fail, InvalidArgument, ...), multi-line
+            text = str(err).strip()
+            first = text.splitlines()[0][:200] if text else type(err).__name__
+            raise ModelError(f"{self.model_path}: inference failed on a {tuple(x.shape)} input ({first})") from err
         self._check_output_shape(list(y.shape), static=False)
         return np.asarray(y)
 
