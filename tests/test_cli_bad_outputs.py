@@ -290,3 +290,19 @@ def test_dataset_synth_names_an_image_it_could_not_write(tmp_path: Path, capsys:
     assert main(["dataset", "synth", "--out", str(out), "--n", "1", "--seed", "1"]) == 2
     line = one_error_line(capsys)
     assert "s1_000000.png: cannot write the image" in line
+
+
+@pytest.mark.parametrize("argv", [
+    ["gcs", "arm", "--mavlink", "udpout:127.0.0.1:9", "--system-id", "999"],
+    ["gcs", "arm", "--mavlink", "udpout:127.0.0.1:9", "--target-system", "0"],
+    ["gcs", "status", "--mavlink", "udpout:127.0.0.1:9", "--timeout", "nan"],
+    ["gcs", "arm", "--mavlink", "udpout:127.0.0.1:9", "--timeout", "-1"],
+    ["gcs", "arm", "--mavlink", "udpout:127.0.0.1:9", "--retries", "-5"],
+    ["vehicle-sim", "--duration", "-1"],
+    ["vehicle-sim", "--duration", "nan"],
+])
+def test_gcs_and_vehicle_sim_refuse_out_of_range_arguments(argv: list[str],
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(argv) == 2
+    flag = next(a for a in argv if a.startswith("--") and a != "--mavlink")
+    assert flag in one_error_line(capsys)

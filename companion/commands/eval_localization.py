@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 from typing import Any
 
 from companion.commands.eval_cmd import get_eval_subparsers
@@ -37,9 +36,14 @@ def _run(args: argparse.Namespace) -> int:
     from companion.config import load_config
     from companion.errors import ConfigError
     from companion.evaluation.localization_eval import evaluate_localization
+    from companion.outputs import check_output_file, write_text_atomic
 
     if args.n < 2:
         raise ConfigError(f"--n: expected at least 2 frames, got {args.n}")
+    if args.seed < 0:
+        raise ConfigError(f"--seed: expected an integer >= 0, got {args.seed}")
+    if args.json:
+        check_output_file(args.json, inputs=(args.config,), atomic=True)
     cfg = load_config(args.config)
     use = {"auto": None, "detector": True, "perturbed": False}[args.coarse]
     res = evaluate_localization(n=args.n, seed=args.seed, cfg=cfg, use_detector=use)
@@ -71,8 +75,5 @@ def _run(args: argparse.Namespace) -> int:
           f"{res.refine_ms_median:.2f} ms per detection" +
           (f"; fallbacks: {res.fallback_reasons}" if res.fallback_reasons else ""), file=out)
     if args.json:
-        try:
-            Path(args.json).write_text(json.dumps(d, indent=2) + "\n", encoding="utf-8")
-        except OSError as err:
-            raise ConfigError(f"{args.json}: cannot write: {err}") from err
+        write_text_atomic(args.json, json.dumps(d, indent=2) + "\n")
     return 0

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 from typing import Any
 
+from companion.errors import CompanionError
 from companion.mavlink.gcs import CommandOutcome, GcsClient
 from companion.mavlink.px4 import MavResult
 from companion.mavlink.signing import load_signing_key
@@ -32,7 +34,18 @@ def register(sub: Any) -> None:
     p.set_defaults(func=_run)
 
 
+def _check_args(args: argparse.Namespace) -> None:
+    for flag, v in (("--system-id", args.system_id), ("--target-system", args.target_system)):
+        if not 1 <= v <= 255:
+            raise CompanionError(f"{flag}: expected a MAVLink system id 1..255, got {v}")
+    if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
+        raise CompanionError(f"--timeout: expected a positive number of seconds, got {args.timeout}")
+    if args.retries < 0:
+        raise CompanionError(f"--retries: expected 0 or more, got {args.retries}")
+
+
 def _run(args: argparse.Namespace) -> int:
+    _check_args(args)
     key = load_signing_key(args.signing_key) if args.signing_key else None
     return asyncio.run(_main(args, key))
 
@@ -63,7 +76,7 @@ async def _main(args: argparse.Namespace, key: bytes | None) -> int:
         arm = args.action == "arm"
         timeout_s = 1.0 if args.timeout is None else args.timeout
         out: CommandOutcome = await client.send_approach(arm, target_system=args.target_system,
-                                                         timeout_s=timeout_s, retries=max(0, args.retries))
+                                                         timeout_s=timeout_s, retries=args.retries)
         await client.wait_companion(0.2 if out.result is not None else 0.0)
         if out.result is None:
             print(f"{args.action}: no COMMAND_ACK after {out.attempts} attempts ({out.elapsed_s:.1f} s)")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import dataclasses
+import math
 import time
 from contextlib import aclosing
 from pathlib import Path
@@ -55,6 +56,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--frames: expected a positive number, got {args.frames}")
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration: expected a positive number of seconds, got {args.duration}")
+    if not (math.isfinite(args.sway) and args.sway >= 0):
+        raise ConfigError(f"--sway: expected a finite radius >= 0 m, got {args.sway}")
     out = Path(args.out)
     check_output_file(out, force=args.force, atomic=True, inputs=(cam.path,))
     compress = args.compress or ("png" if cfg.record.compress_color else None)

@@ -4,13 +4,18 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import logging
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from companion.errors import CompanionError
+from companion.outputs import check_output_file, write_text_atomic
+
+if TYPE_CHECKING:
+    from companion.sim.scenario import Scenario
 
 log = logging.getLogger("companion.sim")
 
@@ -23,6 +28,7 @@ def register(sub: Any) -> None:
     p.add_argument("--json", default=None, metavar="OUT", help="write the result JSON here")
     p.add_argument("--record", default=None, metavar="OUT.mcap",
                    help="record each run (OUT-<run>.mcap when there are several)")
+    p.add_argument("--force", action="store_true", help="overwrite existing --record files")
     p.add_argument("--plot", default=None, metavar="OUT.png", help="trajectory in plan and elevation")
     p.add_argument("--detector", choices=("model", "oracle"), default="model",
                    help="model: the ONNX detector (default); oracle: project the true sleeve (diagnosis only)")
@@ -90,8 +96,43 @@ def _plot(result: Any, out: str) -> None:
     ax2.legend(fontsize=8)
     fig.tight_layout()
     tmp = Path(out).with_name(Path(out).name + ".partial.png")
-    fig.savefig(tmp, dpi=110)
-    tmp.replace(out)
+    try:
+        fig.savefig(tmp, dpi=110)
+        tmp.replace(out)
+    except OSError as err:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise CompanionError(f"{out}: cannot write: {err.strerror or err}") from err
+    finally:
+        plt.close(fig)
+
+
+def _check_outputs(args: argparse.Namespace, scenario: Scenario) -> None:
+    """Every output may be written, before any run starts: --json, --plot, and the recording of each run
+    (an existing one only with --force); no two outputs are the same file."""
+    from companion.sim.closed_loop import record_paths
+
+    inputs = [args.config, args.scenario if Path(args.scenario).is_file() else None]
+    outs: list[Path] = []
+    if args.json:
+        outs.append(check_output_file(args.json, inputs=inputs, atomic=True))
+    if args.plot:
+        try:
+            import matplotlib  # noqa: F401 - only whether it is there
+        except ImportError as err:
+            raise CompanionError("--plot needs matplotlib: pip install 'companion[plot]'") from err
+        outs.append(check_output_file(args.plot, inputs=inputs, atomic=True))
+    if args.record:
+        if Path(args.record).is_dir():
+            raise CompanionError(f"{args.record}: is a directory (give --record a file name)")
+        for rec in record_paths(scenario, args.record, args.run).values():
+            outs.append(check_output_file(rec, force=args.force, inputs=inputs, atomic=True))
+    seen: dict[Path, Path] = {}
+    for o in outs:
+        key = o.resolve()
+        if key in seen:
+            raise CompanionError(f"{o}: named for two outputs (--json, --plot, --record); give each its own file")
+        seen[key] = o
 
 
 def _sim(args: argparse.Namespace) -> int:
@@ -108,6 +149,7 @@ def _sim(args: argparse.Namespace) -> int:
         if missing:
             raise CompanionError(f"scenario {scenario.name} has no run {missing[0]!r} "
                                  f"(runs: {', '.join(sorted(names))})")
+    _check_outputs(args, scenario)
     if args.detector == "oracle":
         print("NOTE: --detector oracle: boxes are the projected TRUE sleeve (+noise), not the learned detector")
         detector: Any = "oracle"
@@ -116,9 +158,7 @@ def _sim(args: argparse.Namespace) -> int:
     result = asyncio.run(run_scenario(scenario, cfg, detector, args.record, args.run))
     print(_table(result))
     if args.json:
-        tmp = Path(args.json).with_name(Path(args.json).name + ".partial")
-        tmp.write_text(json.dumps(result.to_json(), indent=2))
-        tmp.replace(args.json)
+        write_text_atomic(args.json, json.dumps(result.to_json(), indent=2))
     if args.plot:
         _plot(result, args.plot)
     return 0 if all(r.success for r in result.runs) else 1

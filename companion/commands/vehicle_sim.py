@@ -7,10 +7,11 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import time
 from typing import Any
 
-from companion.errors import ScenarioError
+from companion.errors import CompanionError, ScenarioError
 from companion.mavlink.px4 import mode_name
 from companion.sim.scenario import Run, load_scenario
 from companion.sim.vehicle import VehicleEndpoint, vehicle_for_run
@@ -46,6 +47,8 @@ def pick_run(scenario_name: str, which: str) -> Run:
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise CompanionError(f"--duration: expected a positive number of seconds, got {args.duration}")
     run = pick_run(args.scenario, args.run)
     urls = args.mavlink or ["udpout:127.0.0.1:14540"]
     return asyncio.run(_main(run, urls, args.duration))

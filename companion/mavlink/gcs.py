@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import time
 from dataclasses import dataclass
 from types import TracebackType
 
 from companion.domain import ApproachState
+from companion.errors import LinkError
 from companion.mavlink.codec import Codec, DecodedFrame
 from companion.mavlink.px4 import MavAutopilot, MavCmd, MavComponent, MavState, MavType
 from companion.mavlink.signing import signing_timestamp_now
@@ -38,6 +40,17 @@ class CompanionSeen:
     system_status: int
 
 
+def _check_id(what: str, value: int) -> None:
+    """A MAVLink system or component id of ours or of the peer we address: one byte, and not 0 (broadcast)."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 255:
+        raise LinkError(f"{what} {value!r}: expected 1..255 (a MAVLink id is one byte; 0 is broadcast)")
+
+
+def _check_seconds(what: str, value: float) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+        raise LinkError(f"{what} {value!r}: expected a finite number of seconds > 0")
+
+
 class GcsClient:
     """Ground-station side of the approach protocol (async context manager)."""
 
@@ -45,6 +58,10 @@ class GcsClient:
                  component_id: int = int(MavComponent.MISSIONPLANNER), signing_key: bytes | None = None,
                  companion_component: int = int(MavComponent.ONBOARD_COMPUTER),
                  heartbeat_period_s: float = 1.0) -> None:
+        _check_id("system id", system_id)
+        _check_id("component id", component_id)
+        _check_id("companion component id", companion_component)
+        _check_seconds("heartbeat period", heartbeat_period_s)
         self._codec = Codec(system_id, component_id, signing_key=signing_key,
                             signing_timestamp=signing_timestamp_now() if signing_key else 0)
         self._transport = UdpTransport(url, self._datagram)
@@ -111,6 +128,10 @@ class GcsClient:
     async def send_approach(self, arm: bool, *, target_system: int = 1, timeout_s: float = 1.0,
                             retries: int = 3) -> CommandOutcome:
         """Arm (True) or abort (False); ``retries`` resends after the first attempt, ``timeout_s`` each."""
+        _check_id("target system id", target_system)
+        _check_seconds("timeout", timeout_s)
+        if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+            raise LinkError(f"retries {retries!r}: expected a whole number >= 0")
         t0 = time.monotonic()
         n_texts = len(self.texts)
         while not self._acks.empty():

@@ -17,8 +17,10 @@ import asyncio
 import dataclasses
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -39,7 +41,7 @@ from companion.sim.render import Renderer, SceneSpec
 from companion.sim.scenario import Run, Scenario
 from companion.sim.vehicle import VehicleEndpoint, vehicle_for_run
 
-__all__ = ["ORACLE", "RunResult", "SimResult", "config_for_run", "run_scenario"]
+__all__ = ["ORACLE", "RunResult", "SimResult", "config_for_run", "record_paths", "run_scenario"]
 
 log = logging.getLogger("companion.sim")
 
@@ -231,17 +233,28 @@ async def _run_one(run: Run, cfg: Config, detector: BoxDetector | str, record_pa
     )
 
 
+def record_paths(scenario: Scenario, record_path: str | os.PathLike[str],
+                 only: list[str] | None = None) -> dict[str, Path]:
+    """The recording of each selected run: ``record_path`` itself when one run is selected, else
+    ``<stem>-<run><suffix>`` beside it (``flight.mcap`` -> ``flight-a.mcap``, ``flight.rec`` -> ``flight-a.rec``).
+    Run names are unique within a scenario, so no two runs share a file."""
+    base = Path(record_path)
+    names = [r.name for r in scenario.runs if not only or r.name in only]
+    if len(names) == 1:
+        return {names[0]: base}
+    return {n: base.with_name(f"{base.stem}-{n}{base.suffix}") for n in names}
+
+
 async def run_scenario(scenario: Scenario, cfg: Config, detector: BoxDetector | str,
-                       record_path: str | None = None, only: list[str] | None = None) -> SimResult:
+                       record_path: str | os.PathLike[str] | None = None,
+                       only: list[str] | None = None) -> SimResult:
     results = []
+    recs = record_paths(scenario, record_path, only) if record_path else {}
     for i, run in enumerate(scenario.runs):
         if only and run.name not in only:
             continue
-        rec = None
-        if record_path:
-            rec = record_path if len(scenario.runs) == 1 or only else record_path.replace(
-                ".mcap", f"-{run.name}.mcap")
+        rec = recs.get(run.name)
         log.info("run %d/%d: %s", i + 1, len(scenario.runs), run.name)
-        results.append(await _run_one(run, cfg, detector, rec))
+        results.append(await _run_one(run, cfg, detector, str(rec) if rec is not None else None))
     return SimResult(scenario.name, tuple(results))
 

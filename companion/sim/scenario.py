@@ -138,11 +138,15 @@ def _run(d: Any, where: str, index: int) -> Run:
     wind = WindSpec(_vec3(w.get("mean_mps", [0, 0, 0]), f"{where}.wind.mean_mps"),
                     _num(w.get("gust_mps", 0.0), f"{where}.wind.gust_mps", 0, 30))
     seed = d.get("seed", index)
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise ScenarioError(f"{where}.seed: expected an integer, got {seed!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ScenarioError(f"{where}.seed: expected an integer >= 0, got {seed!r}")
     name = d.get("name", f"run-{index + 1}")
     if not isinstance(name, str):
         raise ScenarioError(f"{where}.name: expected a string, got {name!r}")
+    if not name.strip() or not name.isprintable() or any(c in name for c in "/\\"):
+        # the name goes into file names (sim --record OUT-<run>.mcap) and one-line messages
+        raise ScenarioError(f"{where}.name: expected a non-empty printable name without '/' or '\\', "
+                            f"got {name!r}")
     ground = d.get("ground", "farmland")
     if ground not in ("farmland", "village", "forest"):
         raise ScenarioError(f"{where}.ground: expected one of farmland, village, forest, got {ground!r}")
@@ -164,7 +168,14 @@ def parse_scenario(data: Any, name: str, where: str) -> Scenario:
     runs = data["runs"]
     if not isinstance(runs, list) or not runs:
         raise ScenarioError(f"{where}: runs: expected a non-empty list")
-    return Scenario(name, tuple(_run(r, f"{where}: runs[{i}]", i) for i, r in enumerate(runs)))
+    parsed = tuple(_run(r, f"{where}: runs[{i}]", i) for i, r in enumerate(runs))
+    first: dict[str, int] = {}
+    for i, r in enumerate(parsed):
+        if r.name in first:
+            raise ScenarioError(f"{where}: runs[{i}].name: run {r.name!r} given twice "
+                                f"(runs[{first[r.name]}] has the same name)")
+        first[r.name] = i
+    return Scenario(name, parsed)
 
 
 def builtin_scenarios() -> list[str]:
