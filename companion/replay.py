@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import asyncio
 import bisect
+import contextlib
 import dataclasses
+import functools
 import itertools
 import json
 import math
@@ -37,7 +39,7 @@ import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -47,10 +49,11 @@ from companion.camera.mcap_source import McapSource, RecordingTruncatedError, _i
 from companion.camera.mcap_writer import compressed_topic, to_jsonable
 from companion.config import Config, GuidanceConfig, config_to_dict, parse_config
 from companion.domain import AutopilotStatus, OrientedBox, RGBDFrame, Setpoint, VehicleState
-from companion.errors import RecordingError
+from companion.errors import CompanionError, RecordingError
 from companion.geometry import quat_normalize, quat_to_matrix
 from companion.guidance import Guidance, OperatorCommand, TickInputs
 from companion.localize.transforms import interpolate_vehicle_state
+from companion.outputs import write_text_atomic
 from companion.pipeline import BoxDetector, Perception, PerceptionResult
 from companion.recorder import TOPIC_PERCEPTION, TOPIC_SETPOINT, TOPIC_TICK
 
@@ -90,6 +93,7 @@ VELOCITY_FRAME_NED, VELOCITY_FRAME_FRD, VELOCITY_FRAME_BODY_FRD = 1, 2, 3
 GAP_FACTOR = 1.5
 MAX_GAPS_LISTED = 20
 DETECTION_RATE_WINDOW_S = 1.0
+T = TypeVar("T")
 
 # ------------------------------------------------------------------------------------ frame timing
 
@@ -128,6 +132,27 @@ def frame_stats(t_ns: Sequence[int]) -> FrameStats:
 # ------------------------------------------------------------------------------ recorded messages
 
 
+_BAD_VALUE = (KeyError, TypeError, ValueError, OverflowError)  # what a JSON value of the wrong shape raises
+
+
+def _reason(err: Exception) -> str:
+    """A conversion error in words: a missing key by its name (not ``KeyError("['x']")``)."""
+    if isinstance(err, KeyError):
+        return f"missing key {err.args[0]!r}" if err.args else "missing key"
+    return str(err)
+
+
+def _shown(v: Any) -> str:
+    text = repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _object(d: Any, where: str) -> Mapping[str, Any]:
+    if not isinstance(d, Mapping):
+        raise RecordingError(f"{where}: expected a JSON object, got {type(d).__name__} {_shown(d)}")
+    return d
+
+
 def _vec3(v: Any, where: str) -> tuple[float, float, float]:
     if not isinstance(v, (list, tuple)) or len(v) != 3:
         raise RecordingError(f"{where}: expected 3 numbers, got {v!r}")
@@ -144,36 +169,46 @@ def vehicle_from_dict(d: Mapping[str, Any] | None, where: str = "vehicle") -> Ve
     """A ``VehicleState`` from its JSON form (lists -> tuples); None stays None."""
     if d is None:
         return None
+    d = _object(d, where)
     try:
         return VehicleState(int(d["t_ns"]), _vec3(d["p_ned_m"], where + ".p_ned_m"),
                             _vec3(d["v_ned_mps"], where + ".v_ned_mps"),
                             _quat(d["q_ned_frd"], where + ".q_ned_frd"))
-    except (KeyError, TypeError, ValueError) as err:
-        raise RecordingError(f"{where}: not a vehicle state: {err}") from err
+    except _BAD_VALUE as err:
+        raise RecordingError(f"{where}: not a vehicle state: {_reason(err)}") from err
 
 
 def autopilot_from_dict(d: Mapping[str, Any] | None, where: str = "autopilot") -> AutopilotStatus | None:
     if d is None:
         return None
+    d = _object(d, where)
     try:
         return AutopilotStatus(int(d["t_ns"]), bool(d["armed"]), int(d["main_mode"]), int(d["sub_mode"]),
                                str(d["mode_name"]), int(d.get("landed_state", 0)),
                                bool(d.get("connected", True)))
-    except (KeyError, TypeError, ValueError) as err:
-        raise RecordingError(f"{where}: not an autopilot status: {err}") from err
+    except _BAD_VALUE as err:
+        raise RecordingError(f"{where}: not an autopilot status: {_reason(err)}") from err
 
 
-def box_from_dict(d: Mapping[str, Any]) -> OrientedBox:
-    return OrientedBox(float(d["cx_px"]), float(d["cy_px"]), float(d["length_px"]), float(d["width_px"]),
-                       float(d["angle_rad"]), float(d.get("score", 1.0)))
+def box_from_dict(d: Mapping[str, Any], where: str = "box") -> OrientedBox:
+    d = _object(d, where)
+    try:
+        return OrientedBox(float(d["cx_px"]), float(d["cy_px"]), float(d["length_px"]), float(d["width_px"]),
+                           float(d["angle_rad"]), float(d.get("score", 1.0)))
+    except _BAD_VALUE as err:
+        raise RecordingError(f"{where}: not a box: {_reason(err)}") from err
 
 
-def setpoint_from_dict(d: Mapping[str, Any] | None) -> Setpoint | None:
+def setpoint_from_dict(d: Mapping[str, Any] | None, where: str = "setpoint") -> Setpoint | None:
     if d is None:
         return None
-    v = d.get("v_ned_mps")
-    return Setpoint(int(d["t_ns"]), _vec3(d["p_ned_m"], "setpoint.p_ned_m"), float(d["yaw_rad"]),
-                    None if v is None else _vec3(v, "setpoint.v_ned_mps"), str(d.get("reason", "")))
+    d = _object(d, where)
+    try:
+        v = d.get("v_ned_mps")
+        return Setpoint(int(d["t_ns"]), _vec3(d["p_ned_m"], where + ".p_ned_m"), float(d["yaw_rad"]),
+                        None if v is None else _vec3(v, where + ".v_ned_mps"), str(d.get("reason", "")))
+    except _BAD_VALUE as err:
+        raise RecordingError(f"{where}: not a setpoint: {_reason(err)}") from err
 
 
 @dataclass(frozen=True)
@@ -205,19 +240,28 @@ class RecordedSetpoint:
 
 
 def parse_perception(d: Mapping[str, Any]) -> RecordedFrame:
+    d = _object(d, f"{TOPIC_PERCEPTION}: not a perception record")
     try:
         t = int(d["t_ns"])
-        boxes = tuple(box_from_dict(b) for b in d.get("boxes") or ())
-    except (KeyError, TypeError, ValueError) as err:
-        raise RecordingError(f"{TOPIC_PERCEPTION}: not a perception record: {err}") from err
-    vehicle = vehicle_from_dict(d.get("vehicle"), f"{TOPIC_PERCEPTION} at {t} ns: vehicle")
+        raw_boxes = d.get("boxes") or []
+        if not isinstance(raw_boxes, list):
+            raise TypeError(f"boxes: expected a list, got {type(raw_boxes).__name__}")
+    except _BAD_VALUE as err:
+        raise RecordingError(f"{TOPIC_PERCEPTION}: not a perception record: {_reason(err)}") from err
+    where = f"{TOPIC_PERCEPTION} at {t} ns"
+    boxes = tuple(box_from_dict(b, f"{where}: boxes[{i}]") for i, b in enumerate(raw_boxes))
+    vehicle = vehicle_from_dict(d.get("vehicle"), f"{where}: vehicle")
     return RecordedFrame(t, boxes, vehicle, d.get("observation"), d.get("estimate"))
 
 
 def parse_tick(d: Mapping[str, Any]) -> RecordedTick:
+    d = _object(d, f"{TOPIC_TICK}: not a tick record")
     try:
         now = int(d["now_ns"])
-        cmd = OperatorCommand[str(d.get("command", "NONE"))]
+        name = d.get("command", "NONE")
+        if not isinstance(name, str) or name not in OperatorCommand.__members__:
+            raise ValueError(f"command {_shown(name)} is not one of {', '.join(OperatorCommand.__members__)}")
+        cmd = OperatorCommand[name]
         ref = d.get("estimate_frame_t_ns")
         tlf = d.get("t_last_frame_ns")
         inputs = TickInputs(command=cmd,
@@ -226,16 +270,20 @@ def parse_tick(d: Mapping[str, Any]) -> RecordedTick:
                             estimate=None,
                             t_last_frame_ns=None if tlf is None else int(tlf),
                             offboard_denied=bool(d.get("offboard_denied", False)))
-    except (KeyError, TypeError, ValueError) as err:
-        raise RecordingError(f"{TOPIC_TICK}: not a tick record: {err!r}") from err
-    return RecordedTick(now, inputs, None if ref is None else int(ref))
+        ref_ns = None if ref is None else int(ref)
+    except _BAD_VALUE as err:
+        raise RecordingError(f"{TOPIC_TICK}: not a tick record: {_reason(err)}") from err
+    return RecordedTick(now, inputs, ref_ns)
 
 
 def parse_setpoint(d: Mapping[str, Any], now_ns: int) -> RecordedSetpoint:
+    d = _object(d, f"{TOPIC_SETPOINT}: not a setpoint record")
     try:
-        return RecordedSetpoint(now_ns, str(d["state"]), setpoint_from_dict(d.get("setpoint")), d)
-    except (KeyError, TypeError, ValueError) as err:
-        raise RecordingError(f"{TOPIC_SETPOINT}: not a setpoint record: {err!r}") from err
+        state = str(d["state"])
+    except _BAD_VALUE as err:
+        raise RecordingError(f"{TOPIC_SETPOINT}: not a setpoint record: {_reason(err)}") from err
+    return RecordedSetpoint(now_ns, state, setpoint_from_dict(d.get("setpoint"), f"{TOPIC_SETPOINT}: setpoint"),
+                            d)
 
 
 # ------------------------------------------------------------------------------------ PX4 odometry
@@ -289,6 +337,7 @@ class SideChannels:
     odometry: Odometry | None = None
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     truncated: RecordingTruncatedError | None = None
+    path: Path | None = None  # the recording (named in errors)
 
     @property
     def own_recording(self) -> bool:
@@ -336,16 +385,32 @@ def read_side_channels(path: str | os.PathLike[str], cfg: Config) -> SideChannel
         if _is_odometry(ch.topic, name):
             odo_channels.add(ch.id)
 
+    def side(m: Any, parse: Callable[[Any], T]) -> T:
+        """One of our JSON messages, parsed; anything wrong with it is one error naming the file, the topic
+        and the message (as the rest of replay treats a bad side message: the recording is refused)."""
+        where = f"{p}: topic {m.channel.topic}: message at log time {m.message.log_time} ns"
+        try:
+            d = json.loads(m.message.data)
+        except RecursionError as err:
+            raise RecordingError(f"{where}: JSON nested too deeply to read") from err
+        except ValueError as err:  # UnicodeDecodeError included
+            raise RecordingError(f"{where} is not JSON: {err}") from err
+        try:
+            return parse(d)
+        except RecordingError as err:
+            raise RecordingError(f"{p}: {err} (message at log time {m.message.log_time} ns)") from err
+
     try:
         for m in _iter_messages(p, on_channel):
             topic = m.channel.topic
             if topic == TOPIC_PERCEPTION:
-                pr = parse_perception(json.loads(m.message.data))
+                pr = side(m, parse_perception)
                 perception[pr.t_ns] = pr
             elif topic == TOPIC_TICK:
-                ticks.append(parse_tick(json.loads(m.message.data)))
+                ticks.append(side(m, parse_tick))
             elif topic == TOPIC_SETPOINT:
-                setpoints[m.message.log_time] = parse_setpoint(json.loads(m.message.data), m.message.log_time)
+                now = m.message.log_time
+                setpoints[now] = side(m, functools.partial(parse_setpoint, now_ns=now))
             elif topic in color_topics:
                 if first_color is None:
                     first_color = (m.message.log_time, m)
@@ -359,8 +424,6 @@ def read_side_channels(path: str | os.PathLike[str], cfg: Config) -> SideChannel
                                          f"ns cannot be decoded: {err}") from err
     except RecordingTruncatedError as err:
         truncated = err
-    except (ValueError, UnicodeDecodeError) as err:  # JSON that is not JSON
-        raise RecordingError(f"{p}: a companion JSON message cannot be read: {err}") from err
 
     metadata: dict[str, dict[str, str]] = {}
     try:
@@ -384,7 +447,7 @@ def read_side_channels(path: str | os.PathLike[str], cfg: Config) -> SideChannel
     if odo_raw:
         topic = ODOMETRY_TOPIC if ODOMETRY_TOPIC in odo_raw else sorted(odo_raw)[0]
         odometry = _odometry(topic, odo_raw[topic], first_color, factory, p)
-    return SideChannels(topics, perception, tuple(ticks), setpoints, odometry, metadata, truncated)
+    return SideChannels(topics, perception, tuple(ticks), setpoints, odometry, metadata, truncated, p)
 
 
 def _odometry(topic: str, raw: list[tuple[int, Any]], first_color: tuple[int, Any] | None, factory: Any,
@@ -392,7 +455,11 @@ def _odometry(topic: str, raw: list[tuple[int, Any]], first_color: tuple[int, An
     from companion.camera import ros_msgs
 
     log0, msg0 = raw[0]
-    offset = log0 - int(msg0.timestamp) * 1000  # PX4 boot time -> log time
+    try:
+        offset = log0 - int(msg0.timestamp) * 1000  # PX4 boot time -> log time
+    except (AttributeError, *_BAD_VALUE) as err:
+        raise RecordingError(f"{p}: topic {topic}: message at log time {log0} ns has no usable timestamp: "
+                             f"{err}") from err
     if first_color is not None:  # log time -> the image header stamps (the frames' t_ns)
         log_img, m = first_color
         try:
@@ -403,8 +470,12 @@ def _odometry(topic: str, raw: list[tuple[int, Any]], first_color: tuple[int, An
                                  f"{err}") from err
     states: list[VehicleState] = []
     warns: list[str] = []
-    for _, msg in raw:
-        st, w = odometry_state(msg, offset)
+    for log_t, msg in raw:
+        try:
+            st, w = odometry_state(msg, offset)
+        except (AttributeError, *_BAD_VALUE) as err:  # a VehicleOdometry schema without the fields we read
+            raise RecordingError(f"{p}: topic {topic}: message at log time {log_t} ns is not a usable "
+                                 f"{ODOMETRY_TYPE}: {err}") from err
         if w and w not in warns:
             warns.append(w)
         if st is not None:
@@ -418,10 +489,18 @@ def recorded_config(side: SideChannels) -> Config | None:
     text = side.metadata.get("companion", {}).get("config")
     if not text:
         return None
+    where = ("recording metadata companion.config" if side.path is None
+             else f"{side.path}: metadata companion.config")
     try:
-        return parse_config(json.loads(text), "recording metadata companion.config")
+        data = json.loads(text)
+    except RecursionError as err:
+        raise RecordingError(f"{where}: JSON nested too deeply to read") from err
     except ValueError as err:
-        raise RecordingError(f"recording metadata companion.config is not JSON: {err}") from err
+        raise RecordingError(f"{where} is not JSON: {err}") from err
+    try:
+        return parse_config(data, where)
+    except RecursionError as err:
+        raise RecordingError(f"{where}: nested too deeply to be a configuration") from err
 
 
 # ------------------------------------------------------------------------------------ detectors
@@ -830,9 +909,7 @@ def write_report(r: ReplayResult, out_dir: str | os.PathLike[str],
                  summary_json: dict[str, Any] | None = None) -> list[Path]:
     """PNG plots (detection rate, distance, estimate N/E/D/yaw over time; setpoints when guidance ran) and
     summary.json (``summary_json``, default ``summary(r)``) in ``out_dir``. Returns the files written.
-    Raises ``CompanionError`` without matplotlib."""
-    from companion.errors import CompanionError
-
+    Raises ``CompanionError`` without matplotlib, or naming the file that cannot be written (disk full)."""
     d = Path(out_dir)
     try:
         d.mkdir(parents=True, exist_ok=True)
@@ -845,13 +922,17 @@ def write_report(r: ReplayResult, out_dir: str | os.PathLike[str],
         import matplotlib.pyplot as plt
     except ImportError as err:
         raise CompanionError("--report needs matplotlib: pip install 'companion[plot]'") from err
+    plots = _plots(r, d, plt) if r.stamps else []
+    # last, so that a summary.json says the report is whole; atomic: a full disk is one error naming the file,
+    # never an empty or half-written summary.json
+    summ = write_text_atomic(d / "summary.json",
+                             json.dumps(summary_json if summary_json is not None else summary(r), indent=2)
+                             + "\n")
+    return [summ, *plots]
+
+
+def _plots(r: ReplayResult, d: Path, plt: Any) -> list[Path]:
     written: list[Path] = []
-    summ = d / "summary.json"
-    summ.write_text(json.dumps(summary_json if summary_json is not None else summary(r), indent=2) + "\n",
-                    encoding="utf-8")
-    written.append(summ)
-    if not r.stamps:
-        return written
     t0 = r.stamps[0]
     res = r.results
     t = np.array([(x.t_ns - t0) * 1e-9 for x in res])
@@ -922,9 +1003,19 @@ def write_report(r: ReplayResult, out_dir: str | os.PathLike[str],
 
 
 def _save(fig: Any, path: Path, plt: Any) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    """Save a plot as ``path`` (PNG) the way ``write_text_atomic`` writes text: to ``path.partial``, renamed
+    over ``path``; an OS error (disk full) is one ``CompanionError`` naming ``path``, no partial PNG left."""
+    tmp = path.with_name(path.name + ".partial")
+    try:
+        fig.tight_layout()
+        fig.savefig(tmp, dpi=90, format="png")
+        os.replace(tmp, path)
+    except OSError as err:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise CompanionError(f"{path}: cannot write: {err.strerror or err}") from err
+    finally:
+        plt.close(fig)
     return path
 
 

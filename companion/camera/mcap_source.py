@@ -332,14 +332,15 @@ class McapSource(BaseSource):
     def _frame(self, r: _Resolved, cmsg: Any, dmsg: Any, info: CameraIntrinsics, seq: int) -> RGBDFrame:
         color = self._color(cmsg, r)
         depth = ros_msgs.depth_from_image(dmsg, f"{self.path}: topic {r.depth}")
+        t_ns = ros_msgs.stamp_ns(cmsg, f"{self.path}: topic {r.color}")
         ch, cw = color.shape[:2]
         dh, dw = depth.shape
         if (cw, ch) != (dw, dh) or (cw, ch) != (info.width_px, info.height_px):
             raise RecordingError(
-                f"{self.path}: resolutions differ at stamp {ros_msgs.stamp_ns(cmsg)} ns: colour {cw}x{ch} "
+                f"{self.path}: resolutions differ at stamp {t_ns} ns: colour {cw}x{ch} "
                 f"({r.color}), depth {dw}x{dh} ({r.depth}), camera info {info.width_px}x{info.height_px} "
                 f"({r.info})")
-        return RGBDFrame(color, depth, info, ros_msgs.stamp_ns(cmsg), seq)
+        return RGBDFrame(color, depth, info, t_ns, seq)
 
     # ------------------------------------------------------------------------------------------ open
 
@@ -373,6 +374,7 @@ class McapSource(BaseSource):
             if t not in first:
                 raise RecordingError(f"{self.path}: topic {t} has no messages")
         info = ros_msgs.intrinsics_from_camera_info(first[r.info], f"{self.path}: topic {r.info}")
+        ros_msgs.stamp_ns(first[r.depth], f"{self.path}: topic {r.depth}")  # a depth without a header
         self._frame(r, first[r.color], first[r.depth], info, 0)
         return info
 
@@ -405,6 +407,8 @@ class McapSource(BaseSource):
                 self.frames_read = seq
 
         where_info = f"{self.path}: topic {r.info}"
+        first_stamp: dict[str, int] = {}  # topic -> first header stamp, for the error when nothing pairs
+        counts = {r.color: 0, r.depth: 0}
         try:
             for m in _iter_messages(self.path):
                 topic = m.channel.topic
@@ -413,7 +417,9 @@ class McapSource(BaseSource):
                     yield from emit([])
                 elif topic == r.color or topic == r.depth:
                     msg = self._decode(m)
-                    t = ros_msgs.stamp_ns(msg)
+                    t = ros_msgs.stamp_ns(msg, f"{self.path}: topic {topic}")
+                    first_stamp.setdefault(topic, t)
+                    counts[topic] += 1
                     pushed = pairer.push_color(t, msg) if topic == r.color else pairer.push_depth(t, msg)
                     yield from emit(pushed)
                 self.dropped_color, self.dropped_depth = pairer.dropped_color, pairer.dropped_depth
@@ -422,6 +428,14 @@ class McapSource(BaseSource):
             raise RecordingTruncatedError(err.path, err.valid_bytes, err.size_bytes, err.reason, seq) from err
         yield from emit(pairer.flush())
         self.dropped_color, self.dropped_depth = pairer.dropped_color, pairer.dropped_depth
+        if seq == 0:
+            c0, d0 = first_stamp.get(r.color), first_stamp.get(r.depth)
+            off = ("" if c0 is None or d0 is None
+                   else f"; the first depth stamp is {(d0 - c0) / 1e9:+.3f} s from the first colour stamp")
+            raise RecordingError(
+                f"{self.path}: no frames: none of the {counts[r.color]} colour images ({r.color}) has a depth "
+                f"image ({r.depth}, {counts[r.depth]} images) within the pairing tolerance of "
+                f"{self.pair_tolerance_ns / 1e6:g} ms of its header stamp{off}")
 
     async def _frames(self) -> AsyncIterator[RGBDFrame]:
         it = self.frames_sync()

@@ -5,16 +5,21 @@ schemas) on the configured topics. Any other channel can be added with ``write_j
 JSON schema: vehicle states, detections, setpoints), ``write_ros2`` (any ros2msg type) or the raw ``write``.
 
 Writing is atomic: everything goes to ``OUT.partial``; ``close()`` finishes the file (summary, footer),
-flushes it to disk and renames it to ``OUT``. A recording that fails part way leaves only ``OUT.partial``.
+flushes it to disk and renames it to ``OUT``. A write that fails (disk full, read-only) is one
+``RecordingError`` naming ``OUT``; ``OUT`` (an older file included) is left as it was, and what was written
+before the failure stays in ``OUT.partial`` (a flight's recording is worth keeping: MCAP readers read such a
+file up to the damage, and ``companion replay`` says what it kept).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import enum
 import json
 import math
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -87,13 +92,35 @@ class McapWriter:
             self._file: IO[bytes] = open(self.partial_path, "wb")  # noqa: SIM115 - closed in close()/abort()
         except OSError as err:
             raise RecordingError(f"{self.partial_path}: cannot create: {err.strerror or err}") from err
+        self._closed = False
+        self._error: RecordingError | None = None  # the write that failed (the .partial is gone)
         self._writer = _McapWriter(self._file, chunk_size=chunk_size, compression=comp)
-        self._writer.start(profile="ros2", library=f"companion {__version__}")
+        with self._writing():
+            self._writer.start(profile="ros2", library=f"companion {__version__}")
         self._schemas: dict[tuple[str, str, bytes], int] = {}
         self._channels: dict[str, tuple[int, int]] = {}  # topic -> (channel id, schema id)
         self._sequence: dict[str, int] = {}
-        self._closed = False
         self.messages_written = 0
+
+    @contextlib.contextmanager
+    def _writing(self, what: str = "cannot write the recording") -> Iterator[None]:
+        """An OS error in the block (disk full, read-only) ends the recording: the file is closed without a
+        second error, the .partial kept (what was written before), and one ``RecordingError`` naming the file
+        raised (and kept, so ``close()`` says it again instead of pretending that ``OUT`` was written)."""
+        try:
+            yield
+        except OSError as err:
+            self._closed = True
+            with contextlib.suppress(OSError):  # closing flushes what is buffered: the same error again
+                self._file.close()
+            self._error = RecordingError(f"{self.path}: {what}: {err.strerror or err} (not written; what "
+                                         f"was recorded before is in {self.partial_path.name})")
+            raise self._error from err
+
+    @property
+    def failed(self) -> bool:
+        """A write failed: ``OUT`` was not written (what was recorded before is in the .partial file)."""
+        return self._error is not None
 
     # -------------------------------------------------------------------------------- generic channels
 
@@ -109,26 +136,31 @@ class McapWriter:
               message_encoding: str, data: bytes, log_time_ns: int,
               publish_time_ns: int | None = None) -> None:
         """Write one encoded message. The channel is created on first use; a topic keeps its schema."""
-        if self._closed:
-            raise RecordingError(f"{self.path}: writer is closed")
+        self._check_open()
         sd = schema_data.encode() if isinstance(schema_data, str) else bytes(schema_data)
-        sid = self._schema_id(schema_name, schema_encoding, sd)
-        ch = self._channels.get(topic)
-        if ch is None:
-            cid = self._writer.register_channel(topic=topic, message_encoding=message_encoding, schema_id=sid)
-            self._channels[topic] = ch = (cid, sid)
-        elif ch[1] != sid:
-            raise RecordingError(f"{self.path}: topic {topic} already has another schema than {schema_name}")
-        seq = self._sequence.get(topic, 0)
-        self._sequence[topic] = seq + 1
-        try:
+        with self._writing():
+            sid = self._schema_id(schema_name, schema_encoding, sd)
+            ch = self._channels.get(topic)
+            if ch is None:
+                cid = self._writer.register_channel(topic=topic, message_encoding=message_encoding,
+                                                    schema_id=sid)
+                self._channels[topic] = ch = (cid, sid)
+            elif ch[1] != sid:
+                raise RecordingError(f"{self.path}: topic {topic} already has another schema than "
+                                     f"{schema_name}")
+            seq = self._sequence.get(topic, 0)
+            self._sequence[topic] = seq + 1
             self._writer.add_message(channel_id=ch[0], log_time=int(log_time_ns),
                                      publish_time=int(log_time_ns if publish_time_ns is None
                                                       else publish_time_ns),
                                      sequence=seq, data=data)
-        except OSError as err:
-            raise RecordingError(f"{self.partial_path}: write failed: {err.strerror or err}") from err
         self.messages_written += 1
+
+    def _check_open(self) -> None:
+        if self._error is not None:
+            raise RecordingError(str(self._error))
+        if self._closed:
+            raise RecordingError(f"{self.path}: writer is closed")
 
     def write_ros2(self, topic: str, schema_name: str, msgdef_text: str, message: Any,
                    log_time_ns: int) -> None:
@@ -153,7 +185,9 @@ class McapWriter:
                    log_time_ns)
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
-        self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+        self._check_open()
+        with self._writing():
+            self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
 
     # ---------------------------------------------------------------------------------- camera frames
 
@@ -191,28 +225,31 @@ class McapWriter:
     # ------------------------------------------------------------------------------------------ close
 
     def close(self) -> Path:
-        """Finish the file, flush it to disk and move it to its final name. Idempotent. Returns the path."""
+        """Finish the file, flush it to disk and move it to its final name. Idempotent. Returns the path.
+        After a failed write it raises that ``RecordingError`` again (no file was written)."""
+        if self._error is not None:
+            raise RecordingError(str(self._error))
         if self._closed:
             return self.path
-        self._closed = True
-        try:
+        with self._writing("cannot finish the recording"):
             self._writer.finish()
             self._file.flush()
             os.fsync(self._file.fileno())
             self._file.close()
             os.replace(self.partial_path, self.path)
-        except OSError as err:
-            raise RecordingError(f"{self.partial_path}: cannot finish the recording: "
-                                 f"{err.strerror or err}") from err
+        self._closed = True
         return self.path
 
     def abort(self) -> None:
-        """Stop writing and delete the partial file (nothing appears under the final name)."""
-        if self._closed:
+        """Stop writing and delete the partial file (nothing appears under the final name); after a failed
+        write too (the caller discards what was recorded)."""
+        if self._closed and self._error is None:
             return
         self._closed = True
-        self._file.close()
-        self.partial_path.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):  # closing flushes what is buffered, which may fail (disk full)
+            self._file.close()
+        with contextlib.suppress(OSError):
+            self.partial_path.unlink(missing_ok=True)
 
     def __enter__(self) -> McapWriter:
         return self
@@ -220,10 +257,12 @@ class McapWriter:
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         # A recording stopped by an error elsewhere (camera gone, Ctrl-C, cancellation) is still a valid,
-        # shorter recording; only a failure of the writer itself leaves the .partial file behind.
-        if isinstance(exc, RecordingError) and str(self.partial_path) in str(exc):
-            self._closed = True
-            self._file.close()
+        # shorter recording, unless nothing was recorded: then no empty file replaces what is at the path.
+        # After a failed write the .partial keeps what was recorded before, and that error propagates.
+        if exc is not None and self._error is not None:
+            return
+        if exc is not None and self.messages_written == 0:
+            self.abort()
             return
         self.close()
 

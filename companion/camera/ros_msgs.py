@@ -121,10 +121,40 @@ def _header(t_ns: int, frame_id: str) -> dict[str, Any]:
     return {"stamp": {"sec": sec, "nanosec": nanosec}, "frame_id": frame_id}
 
 
-def stamp_ns(msg: Any) -> int:
-    """The header stamp of a decoded message, in nanoseconds."""
-    st = msg.header.stamp
-    return int(st.sec) * 1_000_000_000 + int(st.nanosec)
+def _get(msg: Any, path: str, where: str) -> Any:
+    """The field ``path`` (dotted: ``header.stamp.sec``) of a decoded message; a message whose schema has the
+    right name but lacks the field is one ``RecordingError`` naming it (not an AttributeError)."""
+    value = msg
+    names = path.split(".")
+    for i, name in enumerate(names):
+        if not hasattr(value, name):
+            missing = ".".join(names[: i + 1])
+            raise RecordingError(f"{where + ': ' if where else ''}{type(msg).__name__} message has no field "
+                                 f"{missing!r} (its schema in the file lacks it)")
+        value = getattr(value, name)
+    return value
+
+
+def _int(msg: Any, path: str, where: str) -> int:
+    value = _get(msg, path, where)
+    try:
+        return int(value)
+    except (TypeError, ValueError, OverflowError) as err:
+        raise RecordingError(f"{where + ': ' if where else ''}field {path!r} is not an integer: "
+                             f"{value!r:.40}") from err
+
+
+def _bytes(msg: Any, path: str, where: str) -> bytes | bytearray | memoryview:
+    value = _get(msg, path, where)
+    if not isinstance(value, (bytes, bytearray, memoryview)):
+        raise RecordingError(f"{where + ': ' if where else ''}field {path!r} is not a byte array "
+                             f"(got {type(value).__name__})")
+    return value
+
+
+def stamp_ns(msg: Any, where: str = "") -> int:
+    """The header stamp of a decoded message, in nanoseconds (``where`` prefixes an error)."""
+    return _int(msg, "header.stamp.sec", where) * 1_000_000_000 + _int(msg, "header.stamp.nanosec", where)
 
 
 # --------------------------------------------------------------------------------------------- encoding
@@ -187,43 +217,50 @@ def camera_info_msg(k: CameraIntrinsics, t_ns: int, frame_id: str) -> dict[str, 
 
 # --------------------------------------------------------------------------------------------- decoding
 
-def _field(msg: Any, *names: str) -> Any:
+def _field(msg: Any, where: str, *names: str) -> Any:
     for n in names:
         if hasattr(msg, n):
             return getattr(msg, n)
-    raise RecordingError(f"message has none of the fields {', '.join(names)}")
+    raise RecordingError(f"{where}: {type(msg).__name__} message has none of the fields {', '.join(names)} "
+                         "(its schema in the file lacks them)")
+
+
+def _floats(value: Any, name: str, where: str) -> list[float]:
+    try:
+        return [float(x) for x in value]
+    except (TypeError, ValueError) as err:
+        raise RecordingError(f"{where}: camera info {name} is not a list of numbers: {err}") from err
 
 
 def intrinsics_from_camera_info(msg: Any, where: str) -> CameraIntrinsics:
     """Intrinsics from a decoded CameraInfo (ROS 2 ``k``/``d`` or ROS 1 style ``K``/``D`` field names)."""
-    K = list(_field(msg, "k", "K"))
-    D = tuple(float(x) for x in _field(msg, "d", "D"))
-    w, h = int(msg.width), int(msg.height)
+    K = _floats(_field(msg, where, "k", "K"), "K", where)
+    D = tuple(_floats(_field(msg, where, "d", "D"), "D", where))
+    w, h = _int(msg, "width", where), _int(msg, "height", where)
     if len(K) != 9:
         raise RecordingError(f"{where}: camera info K has {len(K)} values, expected 9")
     try:
-        return CameraIntrinsics(w, h, float(K[0]), float(K[4]), float(K[2]), float(K[5]),
-                                D if any(x != 0.0 for x in D) else ())
+        return CameraIntrinsics(w, h, K[0], K[4], K[2], K[5], D if any(x != 0.0 for x in D) else ())
     except ValueError as err:
         raise RecordingError(f"{where}: camera info is not usable: {err}") from err
 
 
 def _pixels(msg: Any, where: str, dtype: str, channels: int) -> npt.NDArray[Any]:
-    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    h, w, step = _int(msg, "height", where), _int(msg, "width", where), _int(msg, "step", where)
     item = np.dtype(dtype).itemsize * channels
-    data = msg.data
+    data = _bytes(msg, "data", where)
     if step < w * item or len(data) < step * h:
         raise RecordingError(f"{where}: image data has {len(data)} bytes, expected {h} rows of {step} "
                              f"(width {w} x {item} bytes)")
     rows = np.frombuffer(data, dtype=np.uint8, count=step * h).reshape(h, step)[:, : w * item]
-    dt = np.dtype(dtype).newbyteorder(">" if int(msg.is_bigendian) else "<")
+    dt = np.dtype(dtype).newbyteorder(">" if _int(msg, "is_bigendian", where) else "<")
     arr = np.ascontiguousarray(rows).view(dt).reshape((h, w, channels) if channels > 1 else (h, w))
     return arr.astype(np.dtype(dtype), copy=False)  # native byte order
 
 
 def color_from_image(msg: Any, where: str) -> U8:
     """BGR uint8 (H, W, 3) from a decoded ``Image`` with encoding rgb8 or bgr8."""
-    enc = str(msg.encoding)
+    enc = str(_get(msg, "encoding", where))
     if enc not in COLOR_ENCODINGS:
         raise RecordingError(f"{where}: unsupported colour encoding {enc!r} "
                              f"(supported: {', '.join(COLOR_ENCODINGS)})")
@@ -234,7 +271,7 @@ def color_from_image(msg: Any, where: str) -> U8:
 
 def depth_from_image(msg: Any, where: str) -> F32:
     """float32 metres (H, W) from a decoded ``Image`` with encoding 16UC1 (mm) or 32FC1 (m); no data -> 0."""
-    enc = str(msg.encoding)
+    enc = str(_get(msg, "encoding", where))
     if enc in ("16UC1", "mono16"):
         return (_pixels(msg, where, "u2", 1).astype(np.float32) * np.float32(0.001)).astype(np.float32)
     if enc == "32FC1":
@@ -247,13 +284,14 @@ def depth_from_image(msg: Any, where: str) -> F32:
 
 def color_from_compressed(msg: Any, where: str) -> U8:
     """BGR uint8 (H, W, 3) from a decoded ``CompressedImage`` holding JPEG or PNG colour."""
-    fmt = str(msg.format).lower()
+    raw_fmt = str(_get(msg, "format", where))
+    fmt = raw_fmt.lower()
     if not any(f in fmt for f in ("jpeg", "jpg", "png")):
-        raise RecordingError(f"{where}: unsupported compressed format {msg.format!r} (supported: jpeg, png)")
-    buf = np.frombuffer(msg.data, dtype=np.uint8)
+        raise RecordingError(f"{where}: unsupported compressed format {raw_fmt!r} (supported: jpeg, png)")
+    buf = np.frombuffer(_bytes(msg, "data", where), dtype=np.uint8)
     img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
     if img is None:
-        raise RecordingError(f"{where}: compressed image ({len(buf)} bytes, {msg.format!r}) "
+        raise RecordingError(f"{where}: compressed image ({len(buf)} bytes, {raw_fmt!r}) "
                              "cannot be decoded")
     # Payloads are BGR in the usual "bgr8; ..." formats; an "rgb8; ..." prefix means the pixels were RGB.
     if fmt.startswith("rgb8"):

@@ -28,7 +28,7 @@ from companion.camera.base import open_recording
 from companion.camera.mcap_source import McapSource, _scan_topics, check_mcap_file
 from companion.config import Config, load_config
 from companion.errors import CompanionError, RecordingError
-from companion.outputs import check_output_dir, check_output_file
+from companion.outputs import check_output_dir, check_output_file, write_text_atomic
 from companion.pipeline import BoxDetector
 from companion.replay import (  # FrameStats, Gap, frame_stats: kept importable from here
     GAP_FACTOR,
@@ -192,7 +192,7 @@ def run(args: argparse.Namespace) -> int:
     if args.out:
         check_output_file(args.out, force=args.force, inputs=(path,), atomic=True)
     if args.json:
-        check_output_file(args.json, inputs=(path,))
+        check_output_file(args.json, inputs=(path,), atomic=True)
     if args.report:
         check_output_dir(args.report)
     if args.report:
@@ -224,11 +224,8 @@ def run(args: argparse.Namespace) -> int:
     s = summary(result)
     s["notes"] = notes + s["notes"]
     _print_report(result, s, notes)
-    if args.json:
-        try:
-            Path(args.json).write_text(json.dumps(s, indent=2) + "\n", encoding="utf-8")
-        except OSError as err:
-            raise RecordingError(f"{args.json}: cannot write: {err.strerror or err}") from err
+    if args.json:  # atomic: a full disk is one error line, and an older summary stays as it was
+        write_text_atomic(args.json, json.dumps(s, indent=2) + "\n")
     if args.report:
         files = write_report(result, args.report, s)
         print(f"  report: {len(files)} files in {args.report}")

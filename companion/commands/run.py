@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.config import DEFAULT_CONFIG_PATH, Config, load_config
+from companion.errors import RecordingError
 
 log = logging.getLogger("companion.run")
 
@@ -182,8 +183,11 @@ async def run_daemon(cfg: Config, record: str | None) -> int:
     finally:
         if recorder is not None:
             if daemon is not None and daemon.stats.ticks > 0:  # it ran (a dead camera's flight included)
-                path = recorder.close()
-                log.info("recording written to %s", Path(path))
+                try:
+                    path = recorder.close()
+                    log.info("recording written to %s", Path(path))
+                except RecordingError as err:  # a write failed in flight (disk full): the .partial keeps the rest
+                    log.error("recording not finished: %s", err)
             else:  # start-up failed: leave whatever was at that path alone
                 recorder.abort()
                 log.info("nothing recorded (the daemon did not start)")
