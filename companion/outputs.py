@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from companion.errors import CompanionError
 
-__all__ = ["check_output_dir", "check_output_file", "write_text_atomic"]
+__all__ = ["check_output_dir", "check_output_file", "replace_atomic", "write_text_atomic"]
 
 
 def _parent_writable(p: Path) -> None:
@@ -79,6 +79,21 @@ def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
+        os.replace(tmp, p)
+    except OSError as err:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise CompanionError(f"{p}: cannot write: {err.strerror or err}") from err
+    return p
+
+
+def replace_atomic(path: str | os.PathLike[str], write: Callable[[Path], object]) -> Path:
+    """``write(tmp)`` writes the whole output to ``path.partial``, which is then renamed over ``path`` (a plot,
+    a binary file); an OS error is one ``CompanionError`` naming ``path``, and no ``.partial`` is left."""
+    p = Path(path)
+    tmp = p.with_name(p.name + ".partial")
+    try:
+        write(tmp)
         os.replace(tmp, p)
     except OSError as err:
         with contextlib.suppress(OSError):

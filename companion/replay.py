@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import asyncio
 import bisect
-import contextlib
 import dataclasses
 import functools
 import itertools
@@ -53,7 +52,7 @@ from companion.errors import CompanionError, RecordingError
 from companion.geometry import quat_normalize, quat_to_matrix
 from companion.guidance import Guidance, OperatorCommand, TickInputs
 from companion.localize.transforms import interpolate_vehicle_state
-from companion.outputs import write_text_atomic
+from companion.outputs import replace_atomic, write_text_atomic
 from companion.pipeline import BoxDetector, Perception, PerceptionResult
 from companion.recorder import TOPIC_PERCEPTION, TOPIC_SETPOINT, TOPIC_TICK
 
@@ -1005,18 +1004,11 @@ def _plots(r: ReplayResult, d: Path, plt: Any) -> list[Path]:
 def _save(fig: Any, path: Path, plt: Any) -> Path:
     """Save a plot as ``path`` (PNG) the way ``write_text_atomic`` writes text: to ``path.partial``, renamed
     over ``path``; an OS error (disk full) is one ``CompanionError`` naming ``path``, no partial PNG left."""
-    tmp = path.with_name(path.name + ".partial")
     try:
         fig.tight_layout()
-        fig.savefig(tmp, dpi=90, format="png")
-        os.replace(tmp, path)
-    except OSError as err:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise CompanionError(f"{path}: cannot write: {err.strerror or err}") from err
+        return replace_atomic(path, lambda tmp: fig.savefig(tmp, dpi=90, format="png"))
     finally:
         plt.close(fig)
-    return path
 
 
 def config_json(cfg: Config) -> str:

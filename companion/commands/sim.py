@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import json
 import logging
 import math
@@ -12,7 +11,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from companion.errors import CompanionError
-from companion.outputs import check_output_file, write_text_atomic
+from companion.outputs import check_output_file, replace_atomic, write_text_atomic
 
 if TYPE_CHECKING:
     from companion.sim.scenario import Scenario
@@ -95,14 +94,8 @@ def _plot(result: Any, out: str) -> None:
     ax2.set_title("elevation")
     ax2.legend(fontsize=8)
     fig.tight_layout()
-    tmp = Path(out).with_name(Path(out).name + ".partial.png")
     try:
-        fig.savefig(tmp, dpi=110)
-        tmp.replace(out)
-    except OSError as err:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise CompanionError(f"{out}: cannot write: {err.strerror or err}") from err
+        replace_atomic(out, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     finally:
         plt.close(fig)
 
