@@ -63,8 +63,8 @@ def check_output_dir(path: str | os.PathLike[str]) -> Path:
 def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
     """Write ``text`` (UTF-8) to ``path.partial``, flush it to disk and rename it over ``path``: a reader sees the
     old file or the whole new one, never a half-written one (an existing non-regular file such as /dev/null is
-    written in place). An OS error (disk full, read-only, a missing
-    directory) is one ``CompanionError`` naming ``path``, and no ``.partial`` is left behind."""
+    written in place). An OS error (disk full, read-only, a missing directory) is one ``CompanionError``
+    naming ``path``, and no ``.partial`` is left behind."""
     p = Path(path)
     if p.exists() and not p.is_file():  # /dev/null, /dev/stdout, a FIFO: write in place, never replace it
         try:
@@ -73,18 +73,14 @@ def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
         except OSError as err:
             raise CompanionError(f"{p}: cannot write: {err.strerror or err}") from err
         return p
-    tmp = p.with_name(p.name + ".partial")
-    try:
+
+    def write(tmp: Path) -> None:
         with open(tmp, "w", encoding="utf-8") as f:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except OSError as err:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise CompanionError(f"{p}: cannot write: {err.strerror or err}") from err
-    return p
+
+    return replace_atomic(p, write)
 
 
 def replace_atomic(path: str | os.PathLike[str], write: Callable[[Path], object]) -> Path:
