@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import contextlib
 import os
+import stat
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from companion.errors import CompanionError
 
-__all__ = ["check_output_dir", "check_output_file", "replace_atomic", "write_text_atomic"]
+__all__ = ["check_output_dir", "check_output_file", "keep_mode", "rename_target", "replace_atomic", "write_text_atomic",
+           "writes_in_place"]
 
 
 def _parent_writable(p: Path) -> None:
@@ -24,7 +26,8 @@ def check_output_file(path: str | os.PathLike[str], *, force: bool = True,
                       inputs: Iterable[str | os.PathLike[str] | None] = (), atomic: bool = False) -> Path:
     """``path`` may be written: not a directory, not one of ``inputs``, (unless ``force``) not an existing
     file, and writable: itself when it exists (``/dev/null`` included), else its directory; with ``atomic``
-    (written to ``path.partial`` and renamed) always its directory."""
+    (written to ``path.partial`` and renamed, see ``replace_atomic``) the directory of the file a symlink
+    points to, and /dev/null and the like themselves (they are written in place)."""
     p = Path(path)
     for i in inputs:
         if i is not None and Path(i).exists() and p.exists() and p.resolve() == Path(i).resolve():
@@ -33,11 +36,11 @@ def check_output_file(path: str | os.PathLike[str], *, force: bool = True,
         raise CompanionError(f"{p}: is a directory (give a file name)")
     if p.exists() and not force:
         raise CompanionError(f"{p}: already exists (use --force to overwrite)")
-    if p.exists() and (not atomic or not p.is_file()):  # a device or a FIFO (/dev/null) is written in place
+    if p.exists() and (not atomic or writes_in_place(p)):  # a device or a FIFO (/dev/null) is written in place
         if not os.access(p, os.W_OK):
             raise CompanionError(f"{p}: not writable")
         return p
-    _parent_writable(p)
+    _parent_writable(rename_target(p) if atomic else p)
     return p
 
 
@@ -60,37 +63,60 @@ def check_output_dir(path: str | os.PathLike[str]) -> Path:
     return p
 
 
+def writes_in_place(path: str | os.PathLike[str]) -> bool:
+    """An existing output that must be written in place, never replaced by a rename: a device or a FIFO
+    (``/dev/null``), or anything named under /dev or /proc (``/dev/stdout`` redirected to a file)."""
+    p = Path(path)
+    return p.exists() and (not p.is_file() or str(p).startswith(("/dev/", "/proc/")))
+
+
+def rename_target(path: str | os.PathLike[str]) -> Path:
+    """Where a partial-then-rename write of ``path`` lands: the file a symlink points to (the link stays a
+    link), else ``path`` itself."""
+    p = Path(path)
+    return Path(os.path.realpath(p)) if p.is_symlink() else p
+
+
+def keep_mode(old: Path, new: Path) -> None:
+    """Give ``new`` the permission bits of ``old`` when ``old`` exists (a 0600 output stays 0600)."""
+    with contextlib.suppress(FileNotFoundError):
+        os.chmod(new, stat.S_IMODE(os.stat(old).st_mode))
+
+
 def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
     """Write ``text`` (UTF-8) to ``path.partial``, flush it to disk and rename it over ``path``: a reader sees the
-    old file or the whole new one, never a half-written one (an existing non-regular file such as /dev/null is
-    written in place). An OS error (disk full, read-only, a missing directory) is one ``CompanionError``
-    naming ``path``, and no ``.partial`` is left behind."""
-    p = Path(path)
-    if p.exists() and not p.is_file():  # /dev/null, /dev/stdout, a FIFO: write in place, never replace it
-        try:
-            with open(p, "w", encoding="utf-8") as f:
-                f.write(text)
-        except OSError as err:
-            raise CompanionError(f"{p}: cannot write: {err.strerror or err}") from err
-        return p
+    old file or the whole new one, never a half-written one (see ``replace_atomic``: /dev/null is written in
+    place, a symlink's target is replaced, the old file's permissions are kept). An OS error (disk full,
+    read-only, a missing directory) is one ``CompanionError`` naming ``path``, and no ``.partial`` is left."""
 
     def write(tmp: Path) -> None:
         with open(tmp, "w", encoding="utf-8") as f:
             f.write(text)
             f.flush()
-            os.fsync(f.fileno())
+            if tmp.is_file():
+                os.fsync(f.fileno())
 
-    return replace_atomic(p, write)
+    return replace_atomic(path, write)
 
 
 def replace_atomic(path: str | os.PathLike[str], write: Callable[[Path], object]) -> Path:
     """``write(tmp)`` writes the whole output to ``path.partial``, which is then renamed over ``path`` (a plot,
-    a binary file); an OS error is one ``CompanionError`` naming ``path``, and no ``.partial`` is left."""
+    a binary file); an OS error is one ``CompanionError`` naming ``path``, and no ``.partial`` is left.
+    An output that ``writes_in_place`` (/dev/null) gets ``write(path)``; for a symlink the partial file lies
+    beside its target and replaces the target; the replaced file's permission bits are kept."""
     p = Path(path)
-    tmp = p.with_name(p.name + ".partial")
+    if writes_in_place(p):
+        try:
+            write(p)
+        except OSError as err:
+            raise CompanionError(f"{p}: cannot write: {err.strerror or err}") from err
+        return p
+    target = rename_target(p)
+    tmp = target.with_name(target.name + ".partial")
     try:
         write(tmp)
-        os.replace(tmp, p)
+        keep_mode(target, tmp)
+        os.replace(tmp, target)
     except OSError as err:
         with contextlib.suppress(OSError):
             tmp.unlink()

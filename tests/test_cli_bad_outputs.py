@@ -306,3 +306,29 @@ def test_gcs_and_vehicle_sim_refuse_out_of_range_arguments(argv: list[str],
     assert main(argv) == 2
     flag = next(a for a in argv if a.startswith("--") and a != "--mavlink")
     assert flag in one_error_line(capsys)
+
+
+def test_atomic_outputs_keep_a_symlink_and_the_permissions_and_write_devices_in_place(tmp_path: Path) -> None:
+    from companion.camera.mcap_writer import McapWriter
+    from companion.outputs import replace_atomic, write_text_atomic
+
+    target = tmp_path / "target.json"
+    target.write_text("old")
+    target.chmod(0o640)
+    link = tmp_path / "link.json"
+    link.symlink_to(target)
+    write_text_atomic(link, "new")
+    assert link.is_symlink() and target.read_text() == "new"
+    assert (target.stat().st_mode & 0o777) == 0o640
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["link.json", "target.json"]
+    replace_atomic("/dev/null", lambda p: p.write_bytes(b"plot"))
+    assert Path("/dev/null").is_char_device()
+    rec = tmp_path / "rec.mcap"
+    rec.write_bytes(b"old")
+    rec.chmod(0o600)
+    with McapWriter(rec) as w:
+        w.write_json("/x", "X", {"a": 1}, 1)
+    assert (rec.stat().st_mode & 0o777) == 0o600 and rec.read_bytes()[:5] == b"\x89MCAP"
+    with McapWriter("/dev/null") as w:
+        w.write_json("/x", "X", {"a": 1}, 1)
+    assert Path("/dev/null").is_char_device() and not Path("/dev/null.partial").exists()

@@ -502,17 +502,21 @@ def _set_mode_requests(s: socket.socket, codec: Codec, window_s: float) -> int:
 
 @run_async
 async def test_an_unacknowledged_mode_request_is_resent_but_never_after_the_pilot_switched() -> None:
-    for pilot_switches in (False, True):
+    # (mode asked for, the mode a heartbeat shows after the first send or None, resends expected)
+    cases = [(MainMode.OFFBOARD, None, True), (MainMode.OFFBOARD, MainMode.ALTCTL, False),  # the pilot's switch
+             (MainMode.AUTO, MainMode.OFFBOARD, True)]  # a hand-back: OFFBOARD is our own request, not a pilot
+    for asked, seen, resent in cases:
         async with MavLink.from_url("udpin:127.0.0.1:0") as link:
             s, ap = raw_sender(link.local_port(), system_id=1, component_id=1)
             with s:
                 s.send(_autopilot_heartbeat(ap, MainMode.POSCTL))
                 assert await wait_until(lambda: link.autopilot_status() is not None)
-                request = asyncio.create_task(link.request_mode_result(int(MainMode.OFFBOARD), 0, timeout_s=1.0))
+                sub = int(AutoSubMode.LOITER) if asked == MainMode.AUTO else 0
+                request = asyncio.create_task(link.request_mode_result(int(asked), sub, timeout_s=1.0))
                 first = await asyncio.to_thread(_set_mode_requests, s, ap, 0.1)  # the first send, no ACK
                 assert first == 1
-                if pilot_switches:
-                    s.send(_autopilot_heartbeat(ap, MainMode.ALTCTL))  # the pilot's mode switch
+                if seen is not None:
+                    s.send(_autopilot_heartbeat(ap, seen))
                 later = await asyncio.to_thread(_set_mode_requests, s, ap, 1.1)
                 assert await request is None  # never acknowledged
-                assert (later == 0) if pilot_switches else (later >= 2)
+                assert (later >= 2) if resent else (later == 0), (asked, seen, later)

@@ -34,6 +34,7 @@ from companion.camera import ros_msgs
 from companion.config import CameraConfig
 from companion.domain import RGBDFrame
 from companion.errors import RecordingError
+from companion.outputs import keep_mode, rename_target, writes_in_place
 
 __all__ = ["FrameTopics", "McapWriter", "compressed_topic", "to_jsonable"]
 
@@ -80,7 +81,11 @@ class McapWriter:
     def __init__(self, path: str | os.PathLike[str], *, compression: str = "zstd",
                  chunk_size: int = 4 * 1024 * 1024, overwrite: bool = True) -> None:
         self.path = Path(path)
-        self.partial_path = self.path.with_name(self.path.name + ".partial")
+        # /dev/null and the like are written in place; a symlink's target is what the rename replaces
+        self._in_place = writes_in_place(self.path)
+        target = rename_target(self.path)
+        self._target = target
+        self.partial_path = self.path if self._in_place else target.with_name(target.name + ".partial")
         if not overwrite and self.path.exists():
             raise RecordingError(f"{self.path}: already exists")
         try:
@@ -234,9 +239,12 @@ class McapWriter:
         with self._writing("cannot finish the recording"):
             self._writer.finish()
             self._file.flush()
-            os.fsync(self._file.fileno())
+            if not self._in_place:
+                os.fsync(self._file.fileno())
             self._file.close()
-            os.replace(self.partial_path, self.path)
+            if not self._in_place:
+                keep_mode(self._target, self.partial_path)
+                os.replace(self.partial_path, self._target)
         self._closed = True
         return self.path
 
@@ -248,8 +256,9 @@ class McapWriter:
         self._closed = True
         with contextlib.suppress(OSError):  # closing flushes what is buffered, which may fail (disk full)
             self._file.close()
-        with contextlib.suppress(OSError):
-            self.partial_path.unlink(missing_ok=True)
+        if not self._in_place:
+            with contextlib.suppress(OSError):
+                self.partial_path.unlink(missing_ok=True)
 
     def __enter__(self) -> McapWriter:
         return self

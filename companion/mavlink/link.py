@@ -351,11 +351,15 @@ class MavLink:
         def resend_ok() -> bool:
             # A heartbeat newer than the request that shows the mode asked for, or any other change of mode or
             # arming (the pilot took over), ends the resending: a resend must never undo a pilot's switch.
+            # OFFBOARD is not a pilot's switch (our own earlier request): handing back from it keeps resending.
             hb = self._hb
             if hb is None or hb is hb0:
                 return True
-            changed = hb0 is None or hb[2] != hb0[2] or hb[3] != hb0[3]
-            return not (hb[2] == target or changed)
+            if hb[2] == target:
+                return False
+            if decode_custom_mode(hb[2])[0] == MainMode.OFFBOARD and hb[3]:
+                return True  # not a pilot: only an offboard computer (our own request) puts PX4 in OFFBOARD
+            return not (hb0 is None or hb[2] != hb0[2] or hb[3] != hb0[3])
 
         result = await self._command_autopilot(int(MavCmd.DO_SET_MODE),
                                                (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main_mode),
