@@ -11,6 +11,7 @@ __all__ = [
     "ModelError",
     "RecordingError",
     "ScenarioError",
+    "first_line",
 ]
 
 
@@ -44,3 +45,11 @@ class LinkError(CompanionError):
 
 class ScenarioError(CompanionError):
     """A simulation scenario file or name is wrong."""
+
+
+def first_line(err: BaseException, limit: int | None = None) -> str:
+    """The first line of an exception's text (onnxruntime and librealsense raise several lines), at most
+    ``limit`` characters; the exception's type name when it has no text."""
+    text = str(err).strip()
+    line = text.splitlines()[0] if text else type(err).__name__
+    return line if limit is None else line[:limit]

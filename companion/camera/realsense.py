@@ -28,7 +28,7 @@ import numpy as np
 from companion.camera.base import BaseSource
 from companion.config import CameraConfig
 from companion.domain import CameraIntrinsics, RGBDFrame
-from companion.errors import CameraError, FrameTimeoutError, RecordingError
+from companion.errors import CameraError, FrameTimeoutError, RecordingError, first_line
 
 __all__ = ["RECORDING_SUFFIXES", "RealSenseSource", "import_pyrealsense2", "live_capture_ns"]
 
@@ -161,7 +161,7 @@ class RealSenseSource(BaseSource):
                               f"(connected: {', '.join(serials)})")
 
     def _start_error(self, err: RuntimeError) -> CameraError:
-        msg = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        msg = first_line(err)
         if self.path is not None:
             return RecordingError(f"{self.path}: not a playable RealSense recording with colour and depth "
                                   f"({msg})")

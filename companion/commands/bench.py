@@ -44,7 +44,7 @@ def register(sub: Any) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from companion.errors import CompanionError
+    from companion.errors import CompanionError, first_line
     from companion.infer.bench import bench_models, spin_settings
     from companion.infer.detector import shipped_model_path
     from companion.outputs import check_output_file, write_text_atomic
@@ -63,8 +63,7 @@ def _run(args: argparse.Namespace) -> int:
         try:
             ort.InferenceSession(str(m), providers=["CPUExecutionProvider"])
         except Exception as err:  # onnxruntime raises its own exception types, several lines long
-            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            raise CompanionError(f"{m}: not a loadable ONNX model ({first[:200]})") from err
+            raise CompanionError(f"{m}: not a loadable ONNX model ({first_line(err, 200)})") from err
     spins = spin_settings(args.spin_wait)
     res = bench_models(
         [m for _ in spins for m in models],

@@ -20,7 +20,7 @@ import numpy as np
 
 from companion.config import DetectorConfig
 from companion.domain import OrientedBox, RGBDFrame
-from companion.errors import ModelError
+from companion.errors import ModelError, first_line
 from companion.infer.decode import decode_obb, preprocess, rotated_nms, to_oriented_boxes
 
 __all__ = ["DEFAULT_DYNAMIC_SIZE", "SHIPPED_MODEL", "Detector", "shipped_model_path"]
@@ -112,8 +112,7 @@ class Detector:
         try:
             self.session = ort.InferenceSession(str(path), so, providers=list(wanted))
         except Exception as err:  # onnxruntime raises its own exception types
-            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            raise ModelError(f"{path}: not a loadable ONNX model ({first})") from err
+            raise ModelError(f"{path}: not a loadable ONNX model ({first_line(err)})") from err
         self.provider = self.session.get_providers()[0]
         self._validate()
         log.info(
@@ -207,9 +206,8 @@ class Detector:
         try:
             y = self.session.run([self.output_name], {self.input_name: x})[0]
         except Exception as err:  # onnxruntime's own exception types (Fail, InvalidArgument, ...), multi-line
-            text = str(err).strip()
-            first = text.splitlines()[0][:200] if text else type(err).__name__
-            raise ModelError(f"{self.model_path}: inference failed on a {tuple(x.shape)} input ({first})") from err
+            raise ModelError(f"{self.model_path}: inference failed on a {tuple(x.shape)} input "
+                             f"({first_line(err, 200)})") from err
         self._check_output_shape(list(y.shape), static=False)
         return np.asarray(y)
 
