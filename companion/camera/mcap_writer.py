@@ -98,7 +98,7 @@ class McapWriter:
         except OSError as err:
             raise RecordingError(f"{self.partial_path}: cannot create: {err.strerror or err}") from err
         self._closed = False
-        self._error: RecordingError | None = None  # the write that failed (the .partial is gone)
+        self._error: RecordingError | None = None  # the write that failed (the .partial keeps what came before)
         self._writer = _McapWriter(self._file, chunk_size=chunk_size, compression=comp)
         with self._writing():
             self._writer.start(profile="ros2", library=f"companion {__version__}")

@@ -216,12 +216,17 @@ def entry_refusal(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> s
         return f"vehicle not in air (landed state {ap.landed_state})"
     if (ap.main_mode, ap.sub_mode) not in ARMABLE_MODES:
         return f"autopilot in {ap.mode_name or ap.main_mode}, not POSCTL or AUTO_LOITER"
-    v = inputs.vehicle
-    assert v is not None  # link_problem checked it
-    speed = math.hypot(*v.v_ned_mps)
-    if speed > cfg.arm_max_speed_mps:
+    assert inputs.vehicle is not None  # link_problem checked it
+    speed = _too_fast_mps(inputs.vehicle, cfg)
+    if speed is not None:
         return f"vehicle moving at {speed:.2f} m/s (arm in a steady hover, below {cfg.arm_max_speed_mps:g} m/s)"
     return None
+
+
+def _too_fast_mps(v: VehicleState, cfg: GuidanceConfig) -> float | None:
+    """The vehicle's speed when it is above ``arm_max_speed_mps`` (no steady hover), else None."""
+    speed = math.hypot(*v.v_ned_mps)
+    return speed if speed > cfg.arm_max_speed_mps else None
 
 
 def drift_problem(inputs: GuidanceInputs, cfg: GuidanceConfig) -> str | None:
@@ -236,8 +241,8 @@ def drift_problem(inputs: GuidanceInputs, cfg: GuidanceConfig) -> str | None:
     drift_m = math.dist(v.p_ned_m, arm)
     if drift_m > cfg.arm_max_drift_m:
         return f"vehicle moved {drift_m:.2f} m from the arming position before OFFBOARD"
-    speed = math.hypot(*v.v_ned_mps)
-    if speed > cfg.arm_max_speed_mps:
+    speed = _too_fast_mps(v, cfg)
+    if speed is not None:
         return f"vehicle moving at {speed:.2f} m/s before OFFBOARD"
     return None
 
