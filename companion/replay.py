@@ -131,6 +131,7 @@ def frame_stats(t_ns: Sequence[int]) -> FrameStats:
 # ------------------------------------------------------------------------------ recorded messages
 
 
+QUAT_NORM_TOLERANCE = 1e-3  # the daemon records normalised quaternions; a zero or scaled one is not an attitude
 _BAD_VALUE = (KeyError, TypeError, ValueError, OverflowError)  # what a JSON value of the wrong shape raises
 
 
@@ -152,16 +153,28 @@ def _object(d: Any, where: str) -> Mapping[str, Any]:
     return d
 
 
+def _finite(v: Any, where: str) -> float:
+    """A JSON number that is finite (the recorder never writes NaN or infinity for a box, state or setpoint)."""
+    x = float(v)
+    if not math.isfinite(x):
+        raise RecordingError(f"{where}: expected a finite number, got {_shown(v)}")
+    return x
+
+
 def _vec3(v: Any, where: str) -> tuple[float, float, float]:
     if not isinstance(v, (list, tuple)) or len(v) != 3:
-        raise RecordingError(f"{where}: expected 3 numbers, got {v!r}")
-    return (float(v[0]), float(v[1]), float(v[2]))
+        raise RecordingError(f"{where}: expected 3 numbers, got {_shown(v)}")
+    x, y, z = (_finite(c, where) for c in v)
+    return (x, y, z)
 
 
 def _quat(v: Any, where: str) -> tuple[float, float, float, float]:
     if not isinstance(v, (list, tuple)) or len(v) != 4:
-        raise RecordingError(f"{where}: expected a quaternion (w, x, y, z), got {v!r}")
-    return (float(v[0]), float(v[1]), float(v[2]), float(v[3]))
+        raise RecordingError(f"{where}: expected a quaternion (w, x, y, z), got {_shown(v)}")
+    w, x, y, z = (_finite(c, where) for c in v)
+    if abs(math.sqrt(w * w + x * x + y * y + z * z) - 1.0) > QUAT_NORM_TOLERANCE:
+        raise RecordingError(f"{where}: expected a unit quaternion (w, x, y, z), got {_shown(v)}")
+    return (w, x, y, z)
 
 
 def vehicle_from_dict(d: Mapping[str, Any] | None, where: str = "vehicle") -> VehicleState | None:
@@ -192,8 +205,9 @@ def autopilot_from_dict(d: Mapping[str, Any] | None, where: str = "autopilot") -
 def box_from_dict(d: Mapping[str, Any], where: str = "box") -> OrientedBox:
     d = _object(d, where)
     try:
-        return OrientedBox(float(d["cx_px"]), float(d["cy_px"]), float(d["length_px"]), float(d["width_px"]),
-                           float(d["angle_rad"]), float(d.get("score", 1.0)))
+        return OrientedBox(*(_finite(d[k], f"{where}.{k}")
+                             for k in ("cx_px", "cy_px", "length_px", "width_px", "angle_rad")),
+                           _finite(d.get("score", 1.0), f"{where}.score"))
     except _BAD_VALUE as err:
         raise RecordingError(f"{where}: not a box: {_reason(err)}") from err
 

@@ -185,6 +185,18 @@ DEEP = b"[" * 100_000 + b"]" * 100_000
      "command ['x'] is not one of NONE"),
     ("/companion/tick", json.dumps({"command": "NONE"}).encode(), "missing key 'now_ns'"),
     ("/companion/perception", json.dumps({"t_ns": 5, "boxes": {"a": 1}}).encode(), "boxes: expected a list"),
+    ("/companion/perception", json.dumps({"t_ns": 5, "boxes": [
+        {"cx_px": 1.0, "cy_px": float("nan"), "length_px": 9.0, "width_px": 3.0, "angle_rad": 0.0}]}).encode(),
+     "boxes[0].cy_px: expected a finite number, got nan"),
+    ("/companion/tick", json.dumps({"now_ns": 5, "vehicle": {
+        "t_ns": 5, "p_ned_m": [0, 0, -3], "v_ned_mps": [0, 0, 0], "q_ned_frd": [0, 0, 0, 0]}}).encode(),
+     "vehicle.q_ned_frd: expected a unit quaternion"),
+    ("/companion/perception", json.dumps({"t_ns": 5, "boxes": [], "vehicle": {
+        "t_ns": 5, "p_ned_m": [0, float("inf"), -3], "v_ned_mps": [0, 0, 0], "q_ned_frd": [1, 0, 0, 0]}}).encode(),
+     "vehicle.p_ned_m: expected a finite number, got inf"),
+    ("/companion/setpoint", json.dumps({"state": "HOLD", "setpoint": {
+        "t_ns": 5, "p_ned_m": [0, 0, float("nan")], "yaw_rad": 0.0}}).encode(),
+     "setpoint.p_ned_m: expected a finite number"),
 ])
 def test_a_bad_side_message_is_one_line_naming_file_and_topic(
         tmp_path: Path, capsys: pytest.CaptureFixture[str], topic: str, payload: bytes, why: str) -> None:
