@@ -205,9 +205,9 @@ def autopilot_from_dict(d: Mapping[str, Any] | None, where: str = "autopilot") -
 def box_from_dict(d: Mapping[str, Any], where: str = "box") -> OrientedBox:
     d = _object(d, where)
     try:
-        return OrientedBox(*(_finite(d[k], f"{where}.{k}")
-                             for k in ("cx_px", "cy_px", "length_px", "width_px", "angle_rad")),
-                           _finite(d.get("score", 1.0), f"{where}.score"))
+        cx, cy, length, width, angle = (_finite(d[k], f"{where}.{k}")
+                                        for k in ("cx_px", "cy_px", "length_px", "width_px", "angle_rad"))
+        return OrientedBox(cx, cy, length, width, angle, _finite(d.get("score", 1.0), f"{where}.score"))
     except _BAD_VALUE as err:
         raise RecordingError(f"{where}: not a box: {_reason(err)}") from err
 
