@@ -135,6 +135,7 @@ class Daemon:
         self._t_offboard_request_ns: int | None = None  # our latest OFFBOARD request not refused by PX4
         self._offboard_request_task: asyncio.Task[None] | None = None
         self._last_tick_wall = 0.0
+        self._watchdog_checks = 0
         self._last_camera_wall = 0.0
         self._perception_busy_since: float | None = None  # wall time the current inference began
         # (frame t_ns, arrival) of the newest perception result that has not reached a setpoint yet
@@ -160,16 +161,18 @@ class Daemon:
             workers = [tg.create_task(self._supervise("camera", self._camera_loop, lambda: self.stats.frames)),
                        tg.create_task(self._supervise("perception", self._perception_loop,
                                                       lambda: self.stats.frames_processed)),
-                       tg.create_task(self._watchdog_loop())]
+                       tg.create_task(self._supervise("watchdog", self._watchdog_loop,
+                                                      lambda: self._watchdog_checks))]
             try:
                 await self._guidance_loop(stop)
             except Exception:
                 log.exception("guidance tick crashed: stopping the setpoint stream and asking PX4 to hold")
                 self.stats.task_crashes += 1
                 status = 1
-            await self._shutdown()
-            for t in workers:
-                t.cancel()
+            finally:  # a cancellation too (a failed task beside us, the caller's): the hold comes first
+                await self._shutdown()
+                for t in workers:
+                    t.cancel()
         return status
 
     # ------------------------------------------------------------------------------------------ tasks
@@ -387,6 +390,7 @@ class Daemon:
             if now >= next_stats:
                 next_stats = now + 60.0
                 self._log_stats()
+            self._watchdog_checks += 1
             problem = watchdog_problem(now, self._last_tick_wall, self._last_camera_wall,
                                        self._perception_busy_since, self.guidance.state)
             if problem is None:
@@ -446,8 +450,16 @@ class Daemon:
 
     # ---------------------------------------------------------------------------------------- shutdown
 
+    def _on_command_stopping(self, cmd: ApproachCommand) -> tuple[int, str | None]:
+        """The command handler once the daemon is stopping: an arm could no longer be acted on."""
+        if not cmd.arm:
+            return int(MavResult.ACCEPTED), None  # the approach is being ended anyway
+        log.info("arm refused: companion is stopping")
+        return int(MavResult.DENIED), "companion is stopping"
+
     async def _shutdown(self) -> None:
         """Stop streaming; if PX4 was following us, ask it to hold where it is."""
+        self.link.set_command_handler(self._on_command_stopping)
         task = self._offboard_request_task
         if task is not None and not task.done():  # no OFFBOARD resend may land after our AUTO_LOITER
             task.cancel()

@@ -66,7 +66,11 @@ class Notifier:
 
 
 def watchdog_interval_s() -> float | None:
-    """Half of systemd's WatchdogSec (from $WATCHDOG_USEC), or None when no watchdog is configured."""
+    """A quarter of systemd's WatchdogSec (from $WATCHDOG_USEC), or None when no watchdog is configured.
+
+    The daemon withholds a ping while something is wrong, so one withheld check must not let the gap reach
+    WatchdogSec (at half of it, a single late tick meant a restart): at a quarter, a problem has to persist
+    for about three quarters of WatchdogSec or more before systemd restarts the service."""
     usec = os.environ.get("WATCHDOG_USEC")
     if not usec:
         return None
@@ -74,6 +78,6 @@ def watchdog_interval_s() -> float | None:
     if pid and pid != str(os.getpid()):
         return None
     try:
-        return max(0.05, int(usec) / 2e6)
+        return max(0.05, int(usec) / 4e6)
     except ValueError:
         return None

@@ -136,3 +136,28 @@ def test_live_frames_are_back_dated_to_their_global_timestamp_and_nothing_else()
     assert live_capture_ns(mono, wall, future_ms, True) == mono  # a clock step: not trusted
     ancient_ms = (wall - round((MAX_BACKDATE_S + 0.1) * 1e9)) / 1e6
     assert live_capture_ns(mono, wall, ancient_ms, True) == mono
+
+
+def test_a_pipeline_that_will_not_stop_does_not_hold_up_closing(caplog: pytest.LogCaptureFixture) -> None:
+    """A driver wedged after a USB fault: closing gives up after CLOSE_TIMEOUT_S and leaves it to its thread."""
+    import logging
+    import time
+
+    from companion.camera import realsense
+
+    class WedgedPipeline:
+        def stop(self) -> None:
+            time.sleep(realsense.CLOSE_TIMEOUT_S + 1.0)
+
+    src = RealSenseSource(serial=None)
+    src._pipeline = WedgedPipeline()
+
+    async def close() -> float:
+        t0 = time.monotonic()
+        await src._close()
+        return time.monotonic() - t0
+
+    with caplog.at_level(logging.WARNING, logger="companion.camera.realsense"):
+        elapsed_s = asyncio.run(close())
+    assert realsense.CLOSE_TIMEOUT_S - 0.1 <= elapsed_s < realsense.CLOSE_TIMEOUT_S + 0.5
+    assert "did not stop within" in caplog.text

@@ -6,6 +6,7 @@ import asyncio
 import dataclasses
 import logging
 import time
+from collections.abc import Awaitable, Callable
 
 import pytest
 
@@ -22,6 +23,7 @@ from companion.sim.oracle import OracleDetector, PoseLog
 from companion.sim.render import Renderer, SceneSpec
 from companion.sim.scenario import load_scenario
 from companion.sim.vehicle import VehicleEndpoint, vehicle_for_run
+from companion.systemd import Notifier
 
 
 class CrashingDetector:
@@ -43,9 +45,31 @@ class GuidanceThatCrashes(Guidance):
         return super().tick(tick, now_ns)
 
 
+class NotifierThatFails(Notifier):
+    """A systemd notifier whose watchdog ping raises (a bug in that path, a changed socket API)."""
+
+    def __init__(self) -> None:
+        super().__init__(address="")
+        self.pings = 0
+
+    def watchdog(self) -> bool:
+        self.pings += 1
+        raise RuntimeError("watchdog ping blew up")
+
+
+async def _fails_once_flying(daemon: Daemon) -> None:
+    """A task beside the daemon (as ``companion run``'s ready announcer) that fails mid-approach."""
+    t0 = time.monotonic()
+    while daemon.state is not ApproachState.POSITION_ADJUST and time.monotonic() - t0 < 20.0:
+        await asyncio.sleep(0.02)
+    raise RuntimeError(f"a task beside the daemon failed in {daemon.state.name}")
+
+
 async def _bench(cfg: Config, detector_kind: str, guidance_cls: type[Guidance] = Guidance,
                  arm_after_s: float = 1.0, run_for_s: float = 12.0, camera_clock_behind_s: float = 0.0,
-                 stamp_on_arrival: bool = False) -> dict[str, object]:
+                 stamp_on_arrival: bool = False, notifier: Notifier | None = None,
+                 beside: Callable[[Daemon], Awaitable[None]] | None = None,
+                 arm_after_stop: bool = False) -> dict[str, object]:
     run = load_scenario("paper-table5").runs[0]
     vehicle = vehicle_for_run(run)
     ep = VehicleEndpoint(vehicle, ["udpin:127.0.0.1:0", "udpin:127.0.0.1:0"])
@@ -62,13 +86,21 @@ async def _bench(cfg: Config, detector_kind: str, guidance_cls: type[Guidance] =
         return time.monotonic_ns() - behind_ns
 
     daemon = Daemon(cfg, source_factory=lambda: SyntheticSource(renderer, poses, fps=10.0, clock_ns=camera_clock),
-                    link=link, perception=Perception(cfg, detector), stamp_on_arrival=stamp_on_arrival)
+                    link=link, perception=Perception(cfg, detector), stamp_on_arrival=stamp_on_arrival,
+                    notifier=notifier)
     daemon.guidance = guidance_cls(cfg.guidance)
     stop = asyncio.Event()
     out: dict[str, object] = {"daemon": daemon, "endpoint": ep, "detector": detector}
 
     async def operator() -> None:
         async with GcsClient(f"udpout:127.0.0.1:{ep.local_port(1)}") as gcs:
+            if arm_after_stop:  # arm once the daemon has stopped but its link is still open
+                await asyncio.sleep(run_for_s)
+                stop.set()
+                while "status" not in out:
+                    await asyncio.sleep(0.01)
+                out["arm"] = await gcs.send_approach(True)
+                return
             await asyncio.sleep(arm_after_s)
             out["arm"] = (await gcs.send_approach(True)).result
             await asyncio.sleep(run_for_s)
@@ -77,7 +109,11 @@ async def _bench(cfg: Config, detector_kind: str, guidance_cls: type[Guidance] =
     try:
         async with link, asyncio.TaskGroup() as tg:
             tg.create_task(operator())
+            if beside is not None:
+                tg.create_task(beside(daemon))
             out["status"] = await daemon.run(stop)
+    except* RuntimeError as group:
+        out["error"] = group
     finally:
         await ep.close()
     return out
@@ -110,6 +146,36 @@ def test_a_crash_in_the_guidance_tick_stops_streaming_and_asks_px4_to_hold():
     modes = [m.main_mode for m in ep.mode_log]
     assert int(MainMode.OFFBOARD) in modes
     assert modes[-1] == int(MainMode.AUTO)  # held by PX4, not left in OFFBOARD with frozen setpoints
+
+
+def test_a_task_failing_beside_the_daemon_mid_approach_still_gets_px4_to_hold():
+    """The daemon's task is cancelled by its task group, not failed: the hand-back must run all the same."""
+    out = asyncio.run(_bench(Config(), "oracle", beside=_fails_once_flying, run_for_s=20.0))
+    ep: VehicleEndpoint = out["endpoint"]  # type: ignore[assignment]
+    assert "failed in POSITION_ADJUST" in str(out["error"].exceptions[0])  # type: ignore[attr-defined]
+    modes = [m.main_mode for m in ep.mode_log]
+    assert int(MainMode.OFFBOARD) in modes
+    assert modes[-1] == int(MainMode.AUTO)  # held by PX4, not left in OFFBOARD with no setpoints
+
+
+def test_a_failing_watchdog_ping_is_restarted_and_does_not_end_the_flight(caplog):
+    notifier = NotifierThatFails()
+    with caplog.at_level(logging.ERROR, logger="companion.daemon"):
+        out = asyncio.run(_bench(Config(), "oracle", notifier=notifier, run_for_s=15.0))
+    daemon: Daemon = out["daemon"]  # type: ignore[assignment]
+    assert "error" not in out and out["status"] == 0
+    assert notifier.pings >= 3 and daemon.stats.task_crashes >= 3  # tried again and again, each logged
+    assert "watchdog task crashed" in caplog.text
+    states = [s for _, s, _ in daemon.stats.states]
+    assert "HOLD" in states  # the approach went on to the end
+
+
+def test_an_arm_command_after_the_daemon_stopped_is_refused_not_accepted():
+    out = asyncio.run(_bench(Config(), "oracle", arm_after_stop=True, run_for_s=2.0))
+    arm = out["arm"]
+    assert out["status"] == 0
+    assert arm.result == MavResult.DENIED, arm  # type: ignore[attr-defined]
+    assert "stopping" in str(arm), arm
 
 
 def test_frames_on_another_clock_are_stamped_on_arrival_and_the_approach_proceeds():

@@ -32,6 +32,7 @@ from companion.errors import CameraError, FrameTimeoutError, RecordingError, fir
 
 __all__ = ["RECORDING_SUFFIXES", "RealSenseSource", "import_pyrealsense2", "live_capture_ns"]
 
+CLOSE_TIMEOUT_S = 2.0  # longest wait for pipeline.stop() when closing
 MAX_BACKDATE_S = 0.5  # a frame timestamp further in the past than this (or in the future) is not trusted
 
 
@@ -174,7 +175,11 @@ class RealSenseSource(BaseSource):
     async def _close(self) -> None:
         if self._pipeline is not None:
             pipeline, self._pipeline = self._pipeline, None
-            await asyncio.to_thread(_stop_quietly, pipeline)
+            try:  # a wedged driver (after a USB fault) must not hold up the daemon's shutdown
+                await asyncio.wait_for(asyncio.to_thread(_stop_quietly, pipeline), CLOSE_TIMEOUT_S)
+            except TimeoutError:
+                log.warning("%s: the pipeline did not stop within %g s; left to its thread", self.description,
+                            CLOSE_TIMEOUT_S)
 
     # ---------------------------------------------------------------------------------------- frames
 
