@@ -231,3 +231,46 @@ def test_a_model_that_loads_but_fails_at_inference_is_one_model_error(tmp_path: 
         det.detect(_frame())
     msg = str(info.value)
     assert str(p) in msg and "inference failed" in msg and "\n" not in msg
+
+
+def test_a_half_precision_model_is_refused_at_load_not_on_every_frame(tmp_path: Path) -> None:
+    """An ultralytics ``half=True`` export has a float16 input: onnxruntime would refuse each float32 frame."""
+    x = helper.make_tensor_value_info("images", TensorProto.FLOAT16, [1, 3, 384, 640])
+    y = helper.make_tensor_value_info("output0", TensorProto.FLOAT16, [1, 6, 50])
+    c = helper.make_node("Constant", [], ["c"], value=helper.make_tensor("cv", TensorProto.FLOAT16, [1, 6, 50],
+                                                                         np.zeros(300, np.float16).view(np.uint16)
+                                                                         .tolist(), raw=False))
+    m = helper.make_node("ReduceMean", ["images"], ["m"], keepdims=0)
+    z = helper.make_node("Mul", ["m", "m"], ["mz"])
+    add = helper.make_node("Add", ["c", "mz"], ["output0"])
+    model = helper.make_model(helper.make_graph([c, m, z, add], "g", [x], [y]),
+                              opset_imports=[helper.make_opsetid("", 17)])
+    p = tmp_path / "half.onnx"
+    onnx.save(model, str(p))
+    with pytest.raises(ModelError, match=r"input 'images' is tensor\(float16\); expected tensor\(float\)") as ei:
+        Detector(str(p), DetectorConfig(threads=1))
+    assert str(p) in str(ei.value)
+
+
+def test_candidates_with_a_non_finite_box_or_angle_are_no_detections(tmp_path: Path) -> None:
+    out = _one_box_output()
+    out[0, :, 3] = (500.0, 100.0, 40.0, 6.0, 0.95, np.inf)  # the best score, an overflowed angle
+    out[0, :, 4] = (200.0, 300.0, np.nan, 6.0, 0.9, 0.0)
+    p = _const_model(tmp_path / "m.onnx", [1, 3, 384, 640], out)
+    boxes = Detector(str(p), DetectorConfig(threads=1)).detect(_frame())
+    assert len(boxes) == 1 and boxes[0].score == pytest.approx(0.8)
+
+
+def test_an_operating_threshold_below_the_ap_floor_still_counts_its_detections(tmp_path: Path) -> None:
+    from companion.domain import OrientedBox
+    from companion.evaluation.detector_eval import EvalSample, evaluate_detector
+
+    out = _one_box_output()
+    out[0, 4, 0] = 0.007  # the one box, scored between the operating threshold and the AP floor (0.01)
+    out[0, 4, 1:] = 0.0
+    p = _const_model(tmp_path / "m.onnx", [1, 3, 384, 640], out)
+    det = Detector(str(p), DetectorConfig(threads=1, score_threshold=0.005))
+    s = 848 / 640
+    truth = OrientedBox.from_sides(320 * s, 192 * s, 64 * s, 8 * s, 0.5)
+    ev = evaluate_detector(det, [EvalSample("a", _frame().color_bgr, (truth,))])
+    assert ev.recall == 1.0 and ev.precision == 1.0

@@ -1,8 +1,11 @@
 """Precision, recall and mAP@0.5 (exact rotated IoU) of oriented-box detections against labels.
 
-AP is computed like ultralytics / COCO: detections of all images sorted by score, matched greedily (highest
-score first) to the unmatched ground-truth box of highest IoU >= the threshold, the precision envelope
-integrated over 101 recall points. Precision and recall are reported at the operating score threshold
+AP: detections of all images sorted by score, matched greedily as COCO does (highest score first, each to
+the unmatched ground-truth box of highest IoU >= the threshold), the precision envelope integrated over 101
+recall points exactly as ultralytics' ``compute_ap``. (Ultralytics' validator matches IoU-first instead: a
+detection whose best label is taken is a false positive even when a second label overlaps it by the
+threshold; the two rules differ only for a detection overlapping two labels that much, rare for sleeves.)
+Precision and recall are reported at the operating score threshold
 (the detector's configured ``score_threshold``): detections below it do not count.
 
 Beside the plain figures, ``evaluate_detector`` reports them with *unlabelled* sleeves ignored (the convention
@@ -137,6 +140,10 @@ def _pr_curve(scores: npt.ArrayLike, tp: npt.ArrayLike, n_truth: int) -> tuple[F
     return ctp / n_truth, ctp / np.maximum(ctp + cfp, 1)
 
 
+# numpy >= 2 has trapezoid; 1.x (allowed by the dependencies, common on Jetson images) only trapz
+_trapezoid = getattr(np, "trapezoid", None) or np.trapz  # type: ignore[attr-defined]
+
+
 def average_precision(scores: npt.ArrayLike, tp: npt.ArrayLike, n_truth: int) -> float:
     """AP exactly as ultralytics computes it (``compute_ap``, method 'interp'), so our figures compare with
     the paper's: the precision envelope, with sentinels (0, 1) and (1, 0), linearly interpolated at 101
@@ -152,7 +159,7 @@ def average_precision(scores: npt.ArrayLike, tp: npt.ArrayLike, n_truth: int) ->
     mpre = np.concatenate(([1.0], precision, [0.0]))
     mpre = np.flip(np.maximum.accumulate(np.flip(mpre)))
     x = np.linspace(0, 1, 101)
-    return float(np.trapezoid(np.interp(x, mrec, mpre), x))
+    return float(_trapezoid(np.interp(x, mrec, mpre), x))
 
 
 def average_precision_coco(scores: npt.ArrayLike, tp: npt.ArrayLike, n_truth: int) -> float:
@@ -369,13 +376,14 @@ def evaluate_detector(
     precision/recall at the detector's configured threshold; recall split by distance where known."""
     import time
 
+    thr = float(detector.cfg.score_threshold)  # type: ignore[attr-defined]
+    low_threshold = min(low_threshold, thr)  # an operating threshold below it must see its detections
     dets, truths, lat = [], [], []
     for s in samples:
         t0 = time.perf_counter()
         dets.append(detector.detect_image(s.color_bgr, score_threshold=low_threshold))  # type: ignore[attr-defined]
         lat.append(time.perf_counter() - t0)
         truths.append(s.truths)
-    thr = float(detector.cfg.score_threshold)  # type: ignore[attr-defined]
     ev = evaluate(dets, truths, thr, iou_threshold)
     extra: dict[str, object] = {"median_detect_ms": float(np.median(lat) * 1e3) if lat else 0.0}
     n_unl = sum(len(s.unlabelled) for s in samples)

@@ -86,7 +86,9 @@ def decode_obb(
     if out.ndim != 2 or out.shape[0] != 4 + num_classes + 1:
         raise ValueError(f"expected (1, {4 + num_classes + 1}, N), got {np.asarray(raw).shape}")
     scores = out[4 + class_id].astype(np.float64)
-    keep = np.nonzero(scores >= score_threshold)[0]
+    # a candidate with a non-finite box or angle (an overflowing model) is no detection
+    finite = np.isfinite(out[[0, 1, 2, 3, 4 + num_classes]].astype(np.float64)).all(axis=0)
+    keep = np.nonzero((scores >= score_threshold) & finite)[0]
     if keep.size == 0:
         return np.zeros((0, 6), dtype=np.float64)
     if num_classes > 1:  # a candidate belongs to class_id only when that class is its best

@@ -144,8 +144,9 @@ class Detector:
             raise ModelError(
                 f"{path}: input '{inp.name}' has shape {_shape_str(ishape)}; expected (1, 3, H, W)"
             )
-        if "float" not in inp.type:
-            raise ModelError(f"{path}: input '{inp.name}' is {inp.type}; expected tensor(float)")
+        if inp.type != "tensor(float)":  # float16 (an ultralytics half=True export) would fail on every frame
+            raise ModelError(f"{path}: input '{inp.name}' is {inp.type}; expected tensor(float) (float32; "
+                             "export without half precision)")
         h, w = _dim(ishape[2]), _dim(ishape[3])
         meta = dict(self.session.get_modelmeta().custom_metadata_map)
         if h is None or w is None:
