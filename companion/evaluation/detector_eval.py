@@ -7,6 +7,10 @@ detection whose best label is taken is a false positive even when a second label
 threshold; the two rules differ only for a detection overlapping two labels that much, rare for sleeves.)
 Precision and recall are reported at the operating score threshold
 (the detector's configured ``score_threshold``): detections below it do not count.
+The detections are the runtime's own (NMS at ``detector.nms_iou``, at most ``detector.max_detections`` per
+image) down to score 0.01. Ultralytics' validator keeps more (NMS at 0.7, 300 per image); with those two
+settings (a configuration file) the shipped model scored 0.9279 on validation frames 150-649 against 0.9353
+with the defaults, and 300 per image alone 0.9352: the defaults do not flatter the figure.
 
 Beside the plain figures, ``evaluate_detector`` reports them with *unlabelled* sleeves ignored (the convention
 of COCO's ignore regions and DOTA's "difficult" objects): a sleeve in view but below the data set's
