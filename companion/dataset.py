@@ -4,7 +4,8 @@
 
 - ``images/<name>.png``: the colour image (BGR PNG, the renderer's 848x480 by default);
 - ``labels/<name>.txt``: one line per visible sleeve, ``class x1 y1 x2 y2 x3 y3 x4 y4`` with the corners
-  normalised by the image width/height (ultralytics OBB text format; empty file = no sleeve);
+  normalised by the image width/height (ultralytics OBB text format, continuous coordinates: the image
+  spans 0..1; empty file = no sleeve);
 - ``depth/<name>.png``: aligned depth, 16-bit PNG, millimetres (0 = no data);
 - ``meta/<name>.json``: the camera pose, the sleeve's distance and size, the image effects (for analysis).
 
@@ -68,11 +69,19 @@ class LabelledFrame:
     meta: dict[str, object]
 
 
+PIXEL_CENTRE = 0.5  # where a label file puts the centre of pixel 0 (see box_to_label_line)
+
+
 def box_to_label_line(box: OrientedBox, width_px: int, height_px: int, cls: int = 0) -> str:
+    """One ultralytics OBB label line for ``box``.
+
+    Label files use ultralytics' (and the labelling tools') continuous image coordinates: the image spans
+    [0, 1], the centre of pixel i is at (i + 0.5) / W. ``OrientedBox`` puts it at i, so the corners move by
+    half a pixel on the way out (and back in ``label_line_to_box``)."""
     c = box.corners_px()
     vals = []
     for x, y in c:
-        vals += [f"{x / width_px:.6f}", f"{y / height_px:.6f}"]
+        vals += [f"{(x + PIXEL_CENTRE) / width_px:.6f}", f"{(y + PIXEL_CENTRE) / height_px:.6f}"]
     return f"{cls} " + " ".join(vals)
 
 
@@ -94,9 +103,10 @@ def label_line_to_box(line: str, width_px: int, height_px: int) -> tuple[int, Or
         raise ValueError(f"class must be a non-negative integer, got {parts[0]!r}")
     if not all(math.isfinite(v) and -0.5 <= v <= 1.5 for v in coords):
         raise ValueError(f"corners must be normalised image coordinates (0..1): {line.strip()!r}")
-    pts = np.array(coords, np.float32).reshape(4, 2)
-    pts[:, 0] *= width_px
-    pts[:, 1] *= height_px
+    pts = np.array(coords, np.float64).reshape(4, 2)
+    pts[:, 0] = pts[:, 0] * width_px - PIXEL_CENTRE
+    pts[:, 1] = pts[:, 1] * height_px - PIXEL_CENTRE
+    pts = pts.astype(np.float32)
     (cx, cy), (w, h), a = cv2.minAreaRect(pts)
     if not (w > 0.0 and h > 0.0):
         raise ValueError(f"the four corners span no area: {line.strip()!r}")

@@ -63,7 +63,8 @@ def test_decoding_a_known_raw_tensor_gives_known_boxes_in_original_pixels() -> N
     s = 848 / 640
     b0, b1 = boxes
     assert b0.score == pytest.approx(0.9)
-    assert (b0.cx_px, b0.cy_px) == pytest.approx((320 * s, (203 - 11) * s), abs=1e-3)
+    # network coordinates are continuous (pixel i's centre at i + 0.5), OrientedBox's at i: half a pixel back
+    assert (b0.cx_px, b0.cy_px) == pytest.approx((320 * s - 0.5, (203 - 11) * 480 / 362 - 0.5), abs=1e-3)
     assert (b0.length_px, b0.width_px, b0.angle_rad) == pytest.approx((60 * s, 6 * s, 0.25), abs=1e-4)
     # w < h: the long side becomes the length and the angle turns by 90 degrees, normalised to [-pi/2, pi/2)
     assert (b1.length_px, b1.width_px) == pytest.approx((40 * s, 4 * s), abs=1e-4)
@@ -130,3 +131,20 @@ def test_rotated_iou_is_symmetric_bounded_and_invariant_to_the_equivalent_form(
 def test_decoding_rejects_a_tensor_of_the_wrong_layout() -> None:
     with pytest.raises(ValueError, match=r"expected \(1, 6, N\)"):
         decode_obb(np.zeros((1, 7, 10), np.float32), num_classes=1, class_id=0, score_threshold=0.1)
+
+
+def test_the_letterbox_maps_pixel_centres_the_way_opencv_resizes_the_image() -> None:
+    """A block's intensity centroid: OrientedBox convention (pixel i at i) in the image, continuous (pixel i at
+    i + 0.5) in the letterboxed input; ``to_input`` must land where cv2.resize put the block."""
+    img = np.zeros((480, 848, 3), np.uint8)
+    img[200:211, 101:141] = 255  # columns 101..140, rows 200..210
+    x_img, y_img = (101 + 140) / 2, (200 + 210) / 2
+    out, lb = letterbox(img, 640, 384)
+    g = out[..., 0].astype(np.float64) - 114.0 * (out[..., 0] == 114)  # the padding is not the block
+    g[g < 0] = 0
+    ys, xs = np.mgrid[0 : g.shape[0], 0 : g.shape[1]]
+    x_in, y_in = (g * (xs + 0.5)).sum() / g.sum(), (g * (ys + 0.5)).sum() / g.sum()
+    assert lb.to_input(x_img, y_img) == pytest.approx((x_in, y_in), abs=0.06)
+    assert lb.to_image(x_in, y_in) == pytest.approx((x_img, y_img), abs=0.08)
+    # without the half pixel the centre would be this far off, in input pixels
+    assert abs(x_img * lb.scale + lb.pad_x - x_in) > 0.3

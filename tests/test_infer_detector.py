@@ -70,7 +70,7 @@ def test_detector_maps_a_known_output_to_boxes_in_original_pixels(
     assert len(boxes) == 1
     s = 848 / 640
     b = boxes[0]
-    assert (b.cx_px, b.cy_px) == pytest.approx((320 * s, 192 * s), abs=1e-3)
+    assert (b.cx_px, b.cy_px) == pytest.approx((320 * s - 0.5, 192 * 480 / 362 - 0.5), abs=1e-3)
     assert (b.length_px, b.width_px, b.angle_rad, b.score) == pytest.approx(
         (64 * s, 8 * s, 0.5, 0.8), abs=1e-4
     )
@@ -167,7 +167,7 @@ def test_an_ultralytics_style_dota_export_with_15_classes_works_unchanged(tmp_pa
     assert det.input_size == (640, 640)
     (b,) = det.detect(_frame())
     s = 848 / 640  # 848x480 -> 640x362, padded 139 px top
-    assert (b.cx_px, b.cy_px) == pytest.approx((320 * s, (320 - 139) * s), abs=1e-3)
+    assert (b.cx_px, b.cy_px) == pytest.approx((320 * s - 0.5, (320 - 139) * 480 / 362 - 0.5), abs=1e-3)
     assert (b.length_px, b.width_px, b.angle_rad) == pytest.approx((100 * s, 10 * s, -0.3), abs=1e-4)
     assert Detector(str(p), DetectorConfig(num_classes=15, class_id=3)).detect(_frame()) == []
 
@@ -271,6 +271,6 @@ def test_an_operating_threshold_below_the_ap_floor_still_counts_its_detections(t
     p = _const_model(tmp_path / "m.onnx", [1, 3, 384, 640], out)
     det = Detector(str(p), DetectorConfig(threads=1, score_threshold=0.005))
     s = 848 / 640
-    truth = OrientedBox.from_sides(320 * s, 192 * s, 64 * s, 8 * s, 0.5)
+    truth = OrientedBox.from_sides(320 * s - 0.5, 192 * 480 / 362 - 0.5, 64 * s, 8 * s, 0.5)
     ev = evaluate_detector(det, [EvalSample("a", _frame().color_bgr, (truth,))])
     assert ev.recall == 1.0 and ev.precision == 1.0

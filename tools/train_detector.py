@@ -63,8 +63,7 @@ def load_split(
         bx = np.array(
             [
                 [
-                    b.cx_px * lb.scale + lb.pad_x,
-                    b.cy_px * lb.scale + lb.pad_y,
+                    *lb.to_input(b.cx_px, b.cy_px),  # continuous coordinates: the flips below are exact there
                     b.length_px * lb.scale,
                     b.width_px * lb.scale,
                     b.angle_rad,

@@ -31,9 +31,19 @@ F64 = npt.NDArray[np.float64]
 U8 = npt.NDArray[np.uint8]
 
 
+PIXEL_CENTRE = 0.5  # continuous image coordinates of the centre of pixel 0 (see Letterbox)
+
+
 @dataclass(frozen=True)
 class Letterbox:
-    """Mapping from original image pixels to network input pixels: x_in = x * scale + pad_x."""
+    """Mapping between original image pixels and network input pixels.
+
+    Two conventions meet here. ``OrientedBox`` (and the intrinsics, OpenCV's) puts pixel i's centre at i. The
+    network works in continuous image coordinates, as ultralytics trains and exports it: the image spans
+    [0, W], pixel i's centre is at i + 0.5, and the resize scales those coordinates exactly (pixel edges to
+    pixel edges). So x_in = (x + 0.5) * scale_x + pad_x, and back x = (x_in - pad_x) / scale_x - 0.5: without the
+    half pixel a box lands 0.5 * (1 / scale - 1) px off, and a model trained on such mapped labels learns
+    an offset that depends on how its crops were flipped."""
 
     scale: float
     pad_x: float
@@ -42,6 +52,17 @@ class Letterbox:
     new_h: int
     in_w: int
     in_h: int
+    scale_x: float  # what the resize does to each axis: new_w / src_w, new_h / src_h (848x480 -> 640x362:
+    scale_y: float  # 0.75472 and 0.75417; ``scale`` alone would put the bottom rows 0.26 px off)
+
+    def to_input(self, x_px: float, y_px: float) -> tuple[float, float]:
+        """An original-image point (pixel centres at integers) in network input coordinates (continuous)."""
+        return ((x_px + PIXEL_CENTRE) * self.scale_x + self.pad_x,
+                (y_px + PIXEL_CENTRE) * self.scale_y + self.pad_y)
+
+    def to_image(self, x_in: float, y_in: float) -> tuple[float, float]:
+        """The inverse of ``to_input``."""
+        return ((x_in - self.pad_x) / self.scale_x - PIXEL_CENTRE, (y_in - self.pad_y) / self.scale_y - PIXEL_CENTRE)
 
 
 def letterbox_params(src_w: int, src_h: int, in_w: int, in_h: int) -> Letterbox:
@@ -51,7 +72,7 @@ def letterbox_params(src_w: int, src_h: int, in_w: int, in_h: int) -> Letterbox:
     dw, dh = (in_w - new_w) / 2, (in_h - new_h) / 2
     left = round(dw - 0.1)
     top = round(dh - 0.1)
-    return Letterbox(r, float(left), float(top), new_w, new_h, in_w, in_h)
+    return Letterbox(r, float(left), float(top), new_w, new_h, in_w, in_h, new_w / src_w, new_h / src_h)
 
 
 def letterbox(img: U8, in_w: int, in_h: int, pad_value: int = 114) -> tuple[U8, Letterbox]:
@@ -128,8 +149,7 @@ def to_oriented_boxes(dets: F64, lb: Letterbox) -> list[OrientedBox]:
     """Map (K, 6) detections from network input pixels back to the original image; DESIGN.md convention."""
     boxes = []
     for cx, cy, w, h, a, s in dets:
-        ox = (cx - lb.pad_x) / lb.scale
-        oy = (cy - lb.pad_y) / lb.scale
+        ox, oy = lb.to_image(cx, cy)
         if not (math.isfinite(ox) and math.isfinite(oy) and w > 0 and h > 0):
             continue
         boxes.append(OrientedBox.from_sides(ox, oy, w / lb.scale, h / lb.scale, float(a), float(s)))
