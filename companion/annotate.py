@@ -202,8 +202,11 @@ def _rgba(c: tuple[float, float, float, float]) -> dict[str, float]:
 
 def box_loop(box: OrientedBox, t_ns: int, rgba: tuple[float, float, float, float],
              thickness_px: float = 2.0) -> dict[str, Any]:
-    """A ``foxglove.PointsAnnotation`` LINE_LOOP through the four corners of ``box``."""
-    pts = [{"x": float(x), "y": float(y)} for x, y in box.corners_px()]
+    """A ``foxglove.PointsAnnotation`` LINE_LOOP through the four corners of ``box``.
+
+    Foxglove's image coordinates start at the top-left corner of the top-left pixel; ``OrientedBox`` puts
+    that pixel's centre at (0, 0): half a pixel apart."""
+    pts = [{"x": float(x) + 0.5, "y": float(y) + 0.5} for x, y in box.corners_px()]
     return {"timestamp": foxglove_time(t_ns), "type": LINE_LOOP, "points": pts, "outline_color": _rgba(rgba),
             "outline_colors": [], "fill_color": _rgba((0.0, 0.0, 0.0, 0.0)), "thickness": thickness_px}
 
@@ -214,13 +217,13 @@ def image_annotations(t_ns: int, coarse: Sequence[OrientedBox],
     points = [box_loop(b, t_ns, COARSE_RGBA) for b in coarse]
     labels = []
     for b in coarse:
-        labels.append({"timestamp": foxglove_time(t_ns), "position": {"x": b.cx_px, "y": b.cy_px - 8.0},
+        labels.append({"timestamp": foxglove_time(t_ns), "position": {"x": b.cx_px + 0.5, "y": b.cy_px - 7.5},
                        "text": f"{b.score:.2f}", "font_size": 12.0, "text_color": _rgba(COARSE_RGBA),
                        "background_color": _rgba((0.0, 0.0, 0.0, 0.5))})
     if observation is not None:
         f = observation.box_fine
         points.append(box_loop(f, t_ns, FINE_RGBA))
-        labels.append({"timestamp": foxglove_time(t_ns), "position": {"x": f.cx_px, "y": f.cy_px + 18.0},
+        labels.append({"timestamp": foxglove_time(t_ns), "position": {"x": f.cx_px + 0.5, "y": f.cy_px + 18.5},
                        "text": f"{observation.distance_m:.2f} m{'' if observation.refined else ' (coarse)'}",
                        "font_size": 12.0, "text_color": _rgba(FINE_RGBA),
                        "background_color": _rgba((0.0, 0.0, 0.0, 0.5))})
