@@ -25,7 +25,7 @@ from typing import Any
 
 from companion.camera import ros_msgs
 from companion.camera.mcap_writer import McapWriter
-from companion.domain import OrientedBox, RGBDFrame, Setpoint, SleeveEstimate, SleeveObservation
+from companion.domain import PIXEL_CENTRE, OrientedBox, RGBDFrame, Setpoint, SleeveEstimate, SleeveObservation
 
 __all__ = [
     "ESTIMATE_SCHEMA",
@@ -206,7 +206,7 @@ def box_loop(box: OrientedBox, t_ns: int, rgba: tuple[float, float, float, float
 
     Foxglove's image coordinates start at the top-left corner of the top-left pixel; ``OrientedBox`` puts
     that pixel's centre at (0, 0): half a pixel apart."""
-    pts = [{"x": float(x) + 0.5, "y": float(y) + 0.5} for x, y in box.corners_px()]
+    pts = [{"x": float(x) + PIXEL_CENTRE, "y": float(y) + PIXEL_CENTRE} for x, y in box.corners_px()]
     return {"timestamp": foxglove_time(t_ns), "type": LINE_LOOP, "points": pts, "outline_color": _rgba(rgba),
             "outline_colors": [], "fill_color": _rgba((0.0, 0.0, 0.0, 0.0)), "thickness": thickness_px}
 
@@ -217,13 +217,15 @@ def image_annotations(t_ns: int, coarse: Sequence[OrientedBox],
     points = [box_loop(b, t_ns, COARSE_RGBA) for b in coarse]
     labels = []
     for b in coarse:
-        labels.append({"timestamp": foxglove_time(t_ns), "position": {"x": b.cx_px + 0.5, "y": b.cy_px - 7.5},
+        labels.append({"timestamp": foxglove_time(t_ns),
+                       "position": {"x": b.cx_px + PIXEL_CENTRE, "y": b.cy_px + PIXEL_CENTRE - 8.0},
                        "text": f"{b.score:.2f}", "font_size": 12.0, "text_color": _rgba(COARSE_RGBA),
                        "background_color": _rgba((0.0, 0.0, 0.0, 0.5))})
     if observation is not None:
         f = observation.box_fine
         points.append(box_loop(f, t_ns, FINE_RGBA))
-        labels.append({"timestamp": foxglove_time(t_ns), "position": {"x": f.cx_px + 0.5, "y": f.cy_px + 18.5},
+        labels.append({"timestamp": foxglove_time(t_ns),
+                       "position": {"x": f.cx_px + PIXEL_CENTRE, "y": f.cy_px + PIXEL_CENTRE + 18.0},
                        "text": f"{observation.distance_m:.2f} m{'' if observation.refined else ' (coarse)'}",
                        "font_size": 12.0, "text_color": _rgba(FINE_RGBA),
                        "background_color": _rgba((0.0, 0.0, 0.0, 0.5))})

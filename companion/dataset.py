@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from companion.domain import OrientedBox
+from companion.domain import PIXEL_CENTRE, OrientedBox
 from companion.errors import CompanionError
 from companion.geometry import R_BODY_CAM_DOWN, quat_from_euler, quat_to_matrix
 from companion.sim.render import ImageEffects, Renderer, RenderResult, d455_intrinsics, random_scene
@@ -67,9 +67,6 @@ class LabelledFrame:
     result: RenderResult
     boxes: tuple[OrientedBox, ...]
     meta: dict[str, object]
-
-
-PIXEL_CENTRE = 0.5  # where a label file puts the centre of pixel 0 (see box_to_label_line)
 
 
 def box_to_label_line(box: OrientedBox, width_px: int, height_px: int, cls: int = 0) -> str:

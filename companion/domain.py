@@ -6,7 +6,10 @@ Conventions (binding, see DESIGN.md):
 - ``OrientedBox``: centre, ``length_px`` (long side, along the sleeve axis), ``width_px`` (short side),
   ``angle_rad`` of the long side from the image x-axis in [-pi/2, pi/2);
 - quaternions are (w, x, y, z), rotating body vectors into NED (PX4's ``q`` of ATTITUDE_QUATERNION);
-- sleeve yaw is the NED heading of its axis, modulo pi.
+- sleeve yaw is the NED heading of its axis, modulo pi;
+- pixel coordinates put pixel i's centre at i (OpenCV, the intrinsics); where a format counts from the
+  image's corner instead (the network, ultralytics label files, Foxglove), pixel i's centre is at
+  i + ``PIXEL_CENTRE``.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import numpy as np
 import numpy.typing as npt
 
 __all__ = [
+    "PIXEL_CENTRE",
     "ApproachState",
     "AutopilotStatus",
     "CameraIntrinsics",
@@ -32,6 +36,8 @@ __all__ = [
     "VehicleState",
     "normalize_angle_half_pi",
 ]
+
+PIXEL_CENTRE = 0.5  # pixel 0's centre in coordinates that start at the image's corner (see above)
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from companion.domain import OrientedBox
+from companion.domain import PIXEL_CENTRE, OrientedBox
 from companion.infer.rotated_iou import rotated_iou
 
 __all__ = [
@@ -29,9 +29,6 @@ __all__ = [
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
 U8 = npt.NDArray[np.uint8]
-
-
-PIXEL_CENTRE = 0.5  # continuous image coordinates of the centre of pixel 0 (see Letterbox)
 
 
 @dataclass(frozen=True)
