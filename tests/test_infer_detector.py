@@ -237,9 +237,8 @@ def test_a_half_precision_model_is_refused_at_load_not_on_every_frame(tmp_path: 
     """An ultralytics ``half=True`` export has a float16 input: onnxruntime would refuse each float32 frame."""
     x = helper.make_tensor_value_info("images", TensorProto.FLOAT16, [1, 3, 384, 640])
     y = helper.make_tensor_value_info("output0", TensorProto.FLOAT16, [1, 6, 50])
-    c = helper.make_node("Constant", [], ["c"], value=helper.make_tensor("cv", TensorProto.FLOAT16, [1, 6, 50],
-                                                                         np.zeros(300, np.float16).view(np.uint16)
-                                                                         .tolist(), raw=False))
+    c = helper.make_node("Constant", [], ["c"],
+                         value=onnx.numpy_helper.from_array(np.zeros((1, 6, 50), np.float16), "cv"))
     m = helper.make_node("ReduceMean", ["images"], ["m"], keepdims=0)
     z = helper.make_node("Mul", ["m", "m"], ["mz"])
     add = helper.make_node("Add", ["c", "mz"], ["output0"])
