@@ -137,7 +137,11 @@ class GuidanceConfig:
     max_radius_m: float = _f(10.0, 0.5, 200.0, doc="envelope: never beyond this from the arming pose")
     max_step_m: float = _f(0.25, 0.01, 5.0, doc="envelope: largest setpoint move per tick")
     abort_climb_m: float = _f(3.0, 0.0, 50.0, doc="abort climbs to this height above the last estimate")
-    abort_hold_s: float = _f(3.0, 0.0, 600.0)
+    abort_hold_s: float = _f(3.0, 0.0, 600.0, doc="ABORT holds its top this long, then asks PX4 to hold "
+                             "(AUTO_LOITER) while still streaming")
+    hand_back_timeout_s: float = _f(3.0, 0.5, 30.0, doc="ABORT stops streaming once a heartbeat shows PX4 out of "
+                                    "OFFBOARD, or this long after asking it to hold (then PX4's offboard-loss "
+                                    "failsafe takes over)")
 
 
 @dataclass(frozen=True)
@@ -342,6 +346,11 @@ def _cross_check(cfg: Config, where: str) -> None:
         raise ConfigError(f"{where}: guidance.offboard_accept_timeout_s: expected more than "
                           f"mavlink.heartbeat_timeout_s ({cfg.mavlink.heartbeat_timeout_s:g}), "
                           f"got {g.offboard_accept_timeout_s:g}")
+    if g.hand_back_timeout_s <= cfg.mavlink.heartbeat_timeout_s:
+        # the same for the hand-back: a heartbeat must have had the time to show PX4's hold
+        raise ConfigError(f"{where}: guidance.hand_back_timeout_s: expected more than "
+                          f"mavlink.heartbeat_timeout_s ({cfg.mavlink.heartbeat_timeout_s:g}), "
+                          f"got {g.hand_back_timeout_s:g}")
     for key in ("expected_length_m", "expected_diameter_m"):
         lo, hi = getattr(cfg.localization, key)
         if not 0 < lo < hi:

@@ -300,6 +300,9 @@ class Daemon:
         if out.request_offboard:
             self._t_offboard_request_ns = self.clock()
             self._offboard_request_task = self._spawn(self._request_offboard())
+        if out.request_hand_back:  # the abort's top held: ask PX4 to hold while the stream goes on
+            log.info("abort: asking PX4 to hold (AUTO_LOITER), streaming the hold until it does")
+            self._spawn(self._hand_back())
         if out.state is ApproachState.IDLE:
             self._check_orphaned_offboard(inputs.autopilot, now)
         if self.recorder is not None:
@@ -323,8 +326,9 @@ class Daemon:
             # never let a resend of the request switch PX4 to OFFBOARD after we stopped wanting it
             task.cancel()
         if before is ApproachState.ABORT and after is ApproachState.IDLE:
-            # the abort is over and we stop streaming: hand back to PX4's hold rather than to its
-            # offboard-loss failsafe (a pilot take-over goes to IDLE from other states and is left alone)
+            # the stream stops: if PX4 may still follow us (the hold request of ``request_hand_back`` timed
+            # out), ask once more rather than leave it to its offboard-loss failsafe; a no-op once PX4 holds
+            # (a pilot take-over goes to IDLE from other states and is left alone)
             self._spawn(self._hand_back())
         sev = MavSeverity.WARNING if after is ApproachState.ABORT else MavSeverity.INFO
         self._spawn(self.link.send_statustext(f"companion: {text}"[:50], int(sev)))

@@ -102,6 +102,9 @@ async def _bench(cfg: Config, detector_kind: str, guidance_cls: type[Guidance] =
                 out["arm"] = await gcs.send_approach(True)
                 return
             await asyncio.sleep(arm_after_s)
+            # PX4's first heartbeat may come up to 1 s (its period) after the link opened: arm once it has
+            while link.autopilot_status(time.monotonic_ns()) is None:
+                await asyncio.sleep(0.02)
             out["arm"] = (await gcs.send_approach(True)).result
             await asyncio.sleep(run_for_s)
         stop.set()
@@ -134,6 +137,12 @@ def test_a_crashing_detector_is_restarted_and_the_approach_ends_without_an_estim
     assert states[0] == "HOVER_IDENTIFY" and "ABORT" in states and states[-1] == "IDLE"
     assert "POSITION_ADJUST" not in states
     assert daemon.stats.setpoints > 0  # the stream kept going while the detector was failing
+    # the daemon asked PX4 to hold while still streaming, and the stream ended once a heartbeat showed it
+    ep: VehicleEndpoint = out["endpoint"]  # type: ignore[assignment]
+    assert "abort complete: PX4 holds (AUTO_LOITER)" in daemon.stats.states[-1][2], daemon.stats.states
+    assert ep.stats.offboard_losses == 0, "PX4's offboard-loss failsafe never had to act"
+    last = ep.mode_log[-1]
+    assert (last.main_mode, last.sub_mode, last.reason) == (4, 3, "command"), ep.mode_log
 
 
 def test_a_crash_in_the_guidance_tick_stops_streaming_and_asks_px4_to_hold():

@@ -32,6 +32,7 @@ S = ApproachState
 CFG = GuidanceConfig()
 DT_NS = round(1e9 / CFG.rate_hz)
 POSCTL, OFFBOARD = 3, 6
+AUTO, LOITER_SUB = 4, 3
 START = (-12.5, 14.5, -15.5)
 SLEEVE = (-14.5, 14.5, -11.1)
 SLEEVE_YAW = -math.pi / 2  # 90 deg modulo pi
@@ -45,7 +46,8 @@ def estimate(
 
 @dataclass
 class Flight:
-    """A perfect vehicle that sits on its setpoint, and a PX4 that accepts OFFBOARD when asked."""
+    """A perfect vehicle that sits on its setpoint, and a PX4 that accepts OFFBOARD when asked and, with
+    ``holds_when_asked``, switches to AUTO_LOITER when asked to hold."""
 
     cfg: GuidanceConfig = CFG
     p: tuple[float, float, float] = START
@@ -54,8 +56,11 @@ class Flight:
     now: int = 0
     g: Guidance = field(init=False)
     log: list[GuidanceOutput] = field(default_factory=list)
+    sub_mode: int = 0
     offboard_requests: int = 0
     deny_offboard: bool = False
+    holds_when_asked: bool = True
+    hold_requests: int = 0
 
     def __post_init__(self) -> None:
         self.g = Guidance(self.cfg)
@@ -72,7 +77,7 @@ class Flight:
         out = self.g.tick(
             TickInputs(
                 command,
-                AutopilotStatus(now, True, self.mode, 0, "", 2),
+                AutopilotStatus(now, True, self.mode, self.sub_mode, "", 2),
                 VehicleState(now, self.p, q_ned_frd=quat_from_euler(0, 0, self.yaw)),
                 e,
                 now if frames else None,
@@ -84,6 +89,10 @@ class Flight:
             self.offboard_requests += 1
             if not self.deny_offboard:
                 self.mode = OFFBOARD
+        if out.request_hand_back:
+            self.hold_requests += 1
+            if self.holds_when_asked:
+                self.mode, self.sub_mode = AUTO, LOITER_SUB
         if out.setpoint is not None:
             self.p, self.yaw = out.setpoint.p_ned_m, out.setpoint.yaw_rad
         self.log.append(out)
@@ -204,6 +213,47 @@ def test_an_operator_abort_while_docked_climbs_to_the_abort_height() -> None:
     assert out.state is S.ABORT and "operator abort" in out.transition.reason
     f.until(S.IDLE, est=None)
     assert f.p[2] == SLEEVE[2] - CFG.abort_climb_m
+
+
+def _aborted_at_the_top(f: Flight) -> GuidanceOutput:
+    """Dock, abort, and run until guidance asks PX4 to hold; returns that tick's output."""
+    f.tick(OperatorCommand.ARM)
+    f.until(S.HOLD)
+    f.tick(OperatorCommand.ABORT)
+    for _ in range(round((CFG.target_lost_hold_s + CFG.abort_climb_m / CFG.max_speed_v_mps + CFG.abort_hold_s + 5)
+                         * CFG.rate_hz)):
+        out = f.tick(est=None)
+        if out.request_hand_back:
+            return out
+        assert out.state is S.ABORT and out.setpoint is not None
+    raise AssertionError("the hold was never requested")
+
+
+def test_an_abort_asks_px4_to_hold_while_still_streaming_and_stops_once_it_holds() -> None:
+    f = Flight()
+    out = _aborted_at_the_top(f)
+    assert out.state is S.ABORT and out.setpoint is not None, "the request goes out with the stream still on"
+    assert f.p[2] == SLEEVE[2] - CFG.abort_climb_m
+    top_since = f.g.memory.t_abort_top_since_ns
+    assert top_since is not None and (f.now - DT_NS - top_since) * 1e-9 >= CFG.abort_hold_s - 1e-9
+    end = f.tick(est=None)  # the next heartbeat shows AUTO_LOITER
+    assert end.state is S.IDLE and "PX4 holds" in end.transition.reason and end.setpoint is None
+    assert f.hold_requests == 1 and all(not f.tick(est=None).request_hand_back for _ in range(50))
+
+
+def test_a_hold_request_px4_does_not_follow_keeps_the_top_streamed_until_the_timeout() -> None:
+    f = Flight(holds_when_asked=False)
+    out = _aborted_at_the_top(f)
+    assert out.setpoint is not None
+    top, t_asked = out.setpoint.p_ned_m, f.now - DT_NS
+    streamed = []
+    while (end := f.tick(est=None)).state is S.ABORT:
+        assert end.setpoint is not None and end.setpoint.p_ned_m == top and not end.request_hand_back
+        streamed.append(end)
+    assert (f.now - DT_NS - t_asked) * 1e-9 > CFG.hand_back_timeout_s
+    assert len(streamed) >= round(CFG.hand_back_timeout_s * CFG.rate_hz) - 1
+    assert end.state is S.IDLE and "still in OFFBOARD" in end.transition.reason and end.setpoint is None
+    assert f.hold_requests == 1
 
 
 def test_an_abort_with_the_estimate_already_below_the_climb_height_does_not_descend() -> None:
@@ -345,10 +395,18 @@ def test_no_emitted_setpoint_ever_leaves_the_envelope_or_steps(
     for i, t in enumerate(script):
         if i == 0 or (mem.state is S.IDLE and t is not raw_ticks.get(id(t))):
             t = dict(t, command=OperatorCommand.ARM)  # the operator re-arms after every end
-        out = guidance_step(mem, _tick_inputs(t, now, mem.last_setpoint, mode), now, CFG)
+        inputs = _tick_inputs(t, now, mem.last_setpoint, mode)
+        out = guidance_step(mem, inputs, now, CFG)
         if out.request_offboard:
             assert out.state is S.HOVER_IDENTIFY and mem.t_offboard_requested_ns is None
             mode = OFFBOARD
+        if out.request_hand_back:  # (this PX4 never follows it: the stream must end by the timeout)
+            assert out.state is S.ABORT and out.setpoint is not None and mem.t_hand_back_requested_ns is None
+        ap_in = inputs.autopilot
+        if (mem.state is S.ABORT and out.state is S.IDLE and mem.offboard_seen and ap_in is not None
+                and t["autopilot"] == "ok" and ap_in.offboard):
+            asked = mem.t_hand_back_requested_ns  # PX4 follows us: the stream ends only at the timeout
+            assert asked is not None and (now - asked) * 1e-9 > CFG.hand_back_timeout_s, out.transition.reason
         if out.state is S.IDLE:
             mode = POSCTL if t["command"] is not OperatorCommand.ARM else mode
             assert out.setpoint is None and not out.request_offboard

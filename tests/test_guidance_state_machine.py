@@ -19,6 +19,7 @@ from companion.guidance.state_machine import (
     entry_refusal,
     link_problem,
     next_state,
+    should_hand_back,
     should_request_offboard,
     target_problem,
 )
@@ -28,6 +29,7 @@ CFG = GuidanceConfig()
 NOW = 100 * 10**9
 SEC = 10**9
 POSCTL, OFFBOARD = 3, 6
+LOITER = AutopilotStatus(NOW, True, 4, 3, "AUTO_LOITER", 2, True)  # PX4 holding after our hand-back
 ARM_P = (-12.5, 14.5, -15.5)
 SLEEVE_P = (-14.5, 14.5, -11.1)
 
@@ -105,6 +107,9 @@ EVENTS: dict[str, dict[str, object]] = {
     "mid_reached": {"mid_reached": True},
     "dock_reached": {"dock_reached": True},
     "abort_done": {"t_abort_top_since_ns": NOW - round(CFG.abort_hold_s * SEC)},
+    "hold_requested": {"t_abort_top_since_ns": NOW - 5 * SEC, "t_hand_back_requested_ns": NOW - SEC},
+    "px4_holds": {"t_hand_back_requested_ns": NOW - SEC, "autopilot": LOITER},
+    "hold_request_timed_out": {"t_hand_back_requested_ns": NOW - round((CFG.hand_back_timeout_s + 0.1) * SEC)},
 }
 
 ID, HI, PA, AA, H, AB = S.IDLE, S.HOVER_IDENTIFY, S.POSITION_ADJUST, S.ALTITUDE_ADJUST, S.HOLD, S.ABORT
@@ -129,7 +134,10 @@ TABLE: dict[str, tuple[ApproachState, ...]] = {
     "identify_timeout":          (ID, AB, PA, AA, H, AB),
     "mid_reached":               (ID, HI, AA, AA, H, AB),
     "dock_reached":              (ID, HI, PA, H, H, AB),
-    "abort_done":                (ID, HI, PA, AA, H, ID),
+    "abort_done":                (ID, HI, PA, AA, H, AB),
+    "hold_requested":            (ID, HI, PA, AA, H, AB),
+    "px4_holds":                 (ID, ID, ID, ID, ID, ID),
+    "hold_request_timed_out":    (ID, HI, PA, AA, H, ID),
 }
 # fmt: on
 STATES = (ID, HI, PA, AA, H, AB)
@@ -294,6 +302,33 @@ def test_an_abort_in_progress_ignores_link_trouble_and_repeated_aborts() -> None
     )
     assert next_state(S.ABORT, inputs, NOW, CFG) == next_state(S.ABORT, nominal(S.ABORT), NOW, CFG)
     assert next_state(S.ABORT, inputs, NOW, CFG).state is S.ABORT
+
+
+def test_the_hold_is_requested_once_exactly_abort_hold_s_after_the_top_and_only_in_abort() -> None:
+    top = NOW - round(CFG.abort_hold_s * SEC)
+    at_top = dataclasses.replace(nominal(S.ABORT), t_abort_top_since_ns=top)
+    assert should_hand_back(S.ABORT, at_top, NOW, CFG)
+    assert not should_hand_back(S.ABORT, at_top, NOW - 1, CFG)
+    assert not should_hand_back(S.ABORT, nominal(S.ABORT), NOW, CFG), "the top not reached yet"
+    asked = dataclasses.replace(at_top, t_hand_back_requested_ns=NOW - 1)
+    assert not should_hand_back(S.ABORT, asked, NOW, CFG), "once per abort"
+    for state in (ID, HI, PA, AA, H):
+        assert not should_hand_back(state, dataclasses.replace(nominal(state), t_abort_top_since_ns=top), NOW, CFG)
+
+
+def test_after_the_hold_request_the_stream_goes_on_until_px4_holds_or_the_timeout() -> None:
+    asked = NOW - SEC
+    waiting = dataclasses.replace(nominal(S.ABORT), t_abort_top_since_ns=NOW - 5 * SEC, t_hand_back_requested_ns=asked)
+    assert next_state(S.ABORT, waiting, NOW, CFG) == next_state(S.ABORT, nominal(S.ABORT), NOW, CFG)
+    # a heartbeat received after the request shows PX4 holding
+    holds = dataclasses.replace(waiting, autopilot=dataclasses.replace(LOITER, t_ns=asked + 1))
+    tr = next_state(S.ABORT, holds, NOW, CFG)
+    assert tr.state is S.IDLE and tr.reason == "abort complete: PX4 holds (AUTO_LOITER), stopping the setpoint stream"
+    # still in OFFBOARD: the timeout, strictly passed, ends the stream
+    limit = asked + round(CFG.hand_back_timeout_s * SEC)
+    assert next_state(S.ABORT, waiting, limit, CFG).state is S.ABORT
+    tr = next_state(S.ABORT, dataclasses.replace(waiting, autopilot=ap(now=limit)), limit + 1, CFG)
+    assert tr.state is S.IDLE and "still in OFFBOARD" in tr.reason
 
 
 def test_an_estimate_that_jumped_from_the_sleeve_being_approached_is_a_target_problem() -> None:

@@ -70,6 +70,7 @@ guidance:
   max_step_m: 0.25
   abort_climb_m: 3.0
   abort_hold_s: 3.0
+  hand_back_timeout_s: 3.0
 mavlink:
   url: udpin:127.0.0.1:14540
   gcs_url: null

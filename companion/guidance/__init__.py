@@ -17,6 +17,7 @@ Per tick (the daemon's loop, at ``cfg.guidance.rate_hz``)::
     out.state / out.transition.reason     # state of this tick; non-empty reason -> log + STATUSTEXT
     out.setpoint                          # Setpoint to stream (SET_POSITION_TARGET_LOCAL_NED); None: stop
     out.request_offboard                  # True once per approach: send MAV_CMD_DO_SET_MODE(OFFBOARD) now
+    out.request_hand_back                 # True once per abort: send DO_SET_MODE(AUTO_LOITER), keep streaming
     out.docked, out.notes, out.envelope_reason
 
 Arm command acknowledgement: in IDLE, ARM is accepted iff ``out.state is HOVER_IDENTIFY`` (else DENIED with
@@ -41,7 +42,9 @@ estimate that jumped more than ``max_target_jump_m`` / ``max_target_jump_deg`` f
 (another sleeve, never followed); lost for ``target_lost_abort_s`` -> ABORT; a waypoint not reached within
 ``adjust_timeout_s``, link lost (``link_timeout_s``) or operator abort -> ABORT. ABORT holds
 ``target_lost_hold_s``, climbs to ``abort_climb_m`` above the last estimate (never descends), holds
-``abort_hold_s``, then IDLE (stream stops; the daemon hands PX4 to AUTO_LOITER). Leaving OFFBOARD once
+``abort_hold_s``, then asks PX4 to hold (``out.request_hand_back``: the daemon sends DO_SET_MODE AUTO_LOITER) and
+keeps streaming the top until a heartbeat shows PX4 out of OFFBOARD or ``hand_back_timeout_s`` has passed,
+then IDLE (stream stops). Leaving OFFBOARD once
 reached (a PX4 ACK accepting it, or a heartbeat showing it), or disarming -> IDLE at once; a new ARM is needed
 to start again. An abort before OFFBOARD was requested (or after PX4 refused it) goes to IDLE instead of ABORT.
 """
@@ -74,6 +77,7 @@ from companion.guidance.state_machine import (
     entry_refusal,
     link_problem,
     next_state,
+    should_hand_back,
     should_request_offboard,
     target_problem,
 )
@@ -105,6 +109,7 @@ __all__ = [
     "next_state",
     "plan_waypoints",
     "setpoint_for",
+    "should_hand_back",
     "should_request_offboard",
     "step_toward",
     "target_problem",

@@ -2,7 +2,8 @@
 
 ``guidance_step(memory, tick, now_ns, cfg) -> GuidanceOutput`` takes what the daemon observed this tick
 (``TickInputs``) and the memory returned by the previous tick, and returns the new memory, the transition,
-the setpoint to stream (None: stream nothing), whether to request OFFBOARD now, and notes to log.
+the setpoint to stream (None: stream nothing), whether to request OFFBOARD now, whether to ask PX4 to hold
+(AUTO_LOITER) now, and notes to log.
 ``Guidance`` is a small holder of the memory for callers that prefer an object.
 """
 
@@ -31,6 +32,7 @@ from companion.guidance.state_machine import (
     OperatorCommand,
     Transition,
     next_state,
+    should_hand_back,
     should_request_offboard,
     target_problem,
     vehicle_is_finite,
@@ -76,6 +78,7 @@ class GuidanceMemory:
     docked: bool = False  # latched once within tolerance for hold_time_s in HOLD
     abort_top: Pose | None = None
     t_abort_top_since_ns: int | None = None
+    t_hand_back_requested_ns: int | None = None  # ABORT: when PX4 was asked to hold
 
 
 @dataclass(frozen=True)
@@ -86,6 +89,7 @@ class GuidanceOutput:
     request_offboard: bool  # send MAV_CMD_DO_SET_MODE(OFFBOARD) now
     envelope_reason: str  # what the envelope changed in this setpoint ("" when nothing)
     notes: tuple[str, ...]  # further events worth a log line (target lost/regained, docked)
+    request_hand_back: bool = False  # send MAV_CMD_DO_SET_MODE(AUTO_LOITER) now (and keep streaming)
 
     @property
     def state(self) -> ApproachState:
@@ -142,7 +146,8 @@ def guidance_step(mem: GuidanceMemory, tick: TickInputs, now_ns: int, cfg: Guida
         offboard_reached=offboard_reached, t_offboard_requested_ns=mem.t_offboard_requested_ns,
         offboard_denied=tick.offboard_denied, t_target_lost_since_ns=mem.t_target_lost_since_ns,
         t_abort_top_since_ns=mem.t_abort_top_since_ns, offboard_acked_only=offboard_reached and not offboard_seen,
-        arm_mode=mem.arm_mode, approached=mem.identified if mem.state in _TRACKING else None)
+        arm_mode=mem.arm_mode, approached=mem.identified if mem.state in _TRACKING else None,
+        t_hand_back_requested_ns=mem.t_hand_back_requested_ns)
 
     # 1. the target: take a usable estimate as the new reference; track how long it has been lost
     problem = target_problem(base, now_ns, cfg)
@@ -243,7 +248,12 @@ def guidance_step(mem: GuidanceMemory, tick: TickInputs, now_ns: int, cfg: Guida
     request = should_request_offboard(state, req_inputs, now_ns, cfg)
     if request:
         new = dataclasses.replace(new, t_offboard_requested_ns=now_ns)
-    return GuidanceOutput(new, tr, setpoint, request, env_reason, tuple(notes))
+    hand_back = setpoint is not None and should_hand_back(state, dataclasses.replace(
+        base, t_abort_top_since_ns=new.t_abort_top_since_ns,
+        t_hand_back_requested_ns=new.t_hand_back_requested_ns), now_ns, cfg)
+    if hand_back:
+        new = dataclasses.replace(new, t_hand_back_requested_ns=now_ns)
+    return GuidanceOutput(new, tr, setpoint, request, env_reason, tuple(notes), hand_back)
 
 
 class Guidance:

@@ -2,7 +2,8 @@
 
 ``next_state(state, inputs, now_ns, cfg) -> Transition`` picks the next state; every change carries a
 reason the daemon logs and sends as STATUSTEXT. ``entry_refusal`` says why an arm command is refused,
-``should_request_offboard`` when to send MAV_CMD_DO_SET_MODE(OFFBOARD), and ``link_problem`` /
+``should_request_offboard`` when to send MAV_CMD_DO_SET_MODE(OFFBOARD), ``should_hand_back`` when to ask PX4
+to hold (AUTO_LOITER) at the end of an abort, and ``link_problem`` /
 ``target_problem`` name what is wrong with the autopilot link or the target (None: nothing).
 
 Timing rules (all ages are ``now_ns`` minus a timestamp; a limit is exceeded only when strictly passed,
@@ -19,6 +20,10 @@ except the target-lost abort, which fires once the loss has lasted ``target_lost
 An abort goes to ABORT (climb clear, hold, hand back) once OFFBOARD was reached *or requested* (PX4 may be
 in OFFBOARD before its 1 Hz heartbeat says so); only when OFFBOARD was never requested, or was refused,
 does it go straight to IDLE: we were never in control, so there is nothing to climb and the stream stops.
+The hand-back keeps the stream: after ``abort_hold_s`` at the top, guidance asks PX4 to hold (AUTO_LOITER)
+and goes on streaming the top until a heartbeat received after that request shows PX4 out of OFFBOARD
+("abort complete: PX4 holds"), or ``hand_back_timeout_s`` has passed (then the stream stops and PX4's own
+offboard-loss failsafe acts): a lost or refused mode request never leaves PX4 in OFFBOARD without setpoints.
 The approach may be armed only while PX4 holds position itself (POSCTL or AUTO_LOITER, ``ARMABLE_MODES``)
 and the vehicle hovers (slower than ``arm_max_speed_mps``); until OFFBOARD is requested it must stay within
 ``arm_max_drift_m`` of the arming position at that speed (``drift_problem``), else the approach ends: the
@@ -49,6 +54,7 @@ __all__ = [
     "estimate_is_finite",
     "link_problem",
     "next_state",
+    "should_hand_back",
     "should_request_offboard",
     "target_lost_s",
     "target_problem",
@@ -96,6 +102,7 @@ class GuidanceInputs:
     offboard_acked_only: bool = False  # reached through PX4's ACK alone: no heartbeat has shown OFFBOARD yet
     arm_mode: tuple[int, int] | None = None  # (main, sub) PX4 mode the approach was armed in
     approached: SleeveEstimate | None = None  # the sleeve identified when the vehicle began to fly to it
+    t_hand_back_requested_ns: int | None = None  # ABORT: when PX4 was asked to hold (None: not yet)
 
 
 @dataclass(frozen=True)
@@ -256,6 +263,13 @@ def should_request_offboard(state: ApproachState, inputs: GuidanceInputs, now_ns
             and link_problem(inputs, now_ns, cfg) is None and drift_problem(inputs, cfg) is None)
 
 
+def should_hand_back(state: ApproachState, inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> bool:
+    """Ask PX4 to hold (DO_SET_MODE AUTO_LOITER) now? Once per abort, ``abort_hold_s`` after reaching the top."""
+    top = inputs.t_abort_top_since_ns
+    return (state is ApproachState.ABORT and top is not None and inputs.t_hand_back_requested_ns is None
+            and _age_s(now_ns, top) >= cfg.abort_hold_s)
+
+
 def _maybe_in_offboard(inputs: GuidanceInputs) -> bool:
     """PX4 is, or may already be, in OFFBOARD: reached, or requested and not refused."""
     return inputs.offboard_reached or (inputs.t_offboard_requested_ns is not None and not inputs.offboard_denied)
@@ -275,6 +289,10 @@ def _common_exit(state: ApproachState, inputs: GuidanceInputs, now_ns: int,
     seen = inputs.offboard_reached and not inputs.offboard_acked_only  # a heartbeat has shown OFFBOARD
     if ap_fresh and ap is not None:
         mode = ap.mode_name or str(ap.main_mode)
+        asked = inputs.t_hand_back_requested_ns
+        if state is ApproachState.ABORT and asked is not None and ap.t_ns > asked and not ap.offboard:
+            return Transition(ApproachState.IDLE, f"abort complete: PX4 holds ({mode}), stopping the setpoint "
+                                                  "stream")
         if seen and not ap.offboard:
             return Transition(ApproachState.IDLE, f"autopilot left OFFBOARD (now {mode}): approach ended, "
                                                   "re-arm to start again")
@@ -369,10 +387,11 @@ def next_state(state: ApproachState, inputs: GuidanceInputs, now_ns: int, cfg: G
             lost = _lost_abort(inputs, now_ns, cfg)
             return lost if lost is not None else stay
         case ApproachState.ABORT:
-            top = inputs.t_abort_top_since_ns
-            if top is not None and _age_s(now_ns, top) >= cfg.abort_hold_s:
+            asked = inputs.t_hand_back_requested_ns
+            if asked is not None and _age_s(now_ns, asked) > cfg.hand_back_timeout_s:
                 return Transition(ApproachState.IDLE,
-                                  "abort complete: climbed clear, stopping the setpoint stream")
+                                  f"abort complete: PX4 still in OFFBOARD {cfg.hand_back_timeout_s:g} s after "
+                                  "the hold request, stopping the setpoint stream")
             return stay
         case _:
             assert_never(state)
