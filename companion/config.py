@@ -139,7 +139,7 @@ class GuidanceConfig:
     abort_climb_m: float = _f(3.0, 0.0, 50.0, doc="abort climbs to this height above the last estimate")
     abort_hold_s: float = _f(3.0, 0.0, 600.0, doc="ABORT holds its top this long, then asks PX4 to hold "
                              "(AUTO_LOITER) while still streaming")
-    hand_back_timeout_s: float = _f(3.0, 0.5, 30.0, doc="ABORT stops streaming once a heartbeat shows PX4 out of "
+    hand_back_timeout_s: float = _f(3.0, 1.5, 30.0, doc="ABORT stops streaming once a heartbeat shows PX4 out of "
                                     "OFFBOARD, or this long after asking it to hold (then PX4's offboard-loss "
                                     "failsafe takes over)")
 
@@ -347,7 +347,7 @@ def _cross_check(cfg: Config, where: str) -> None:
                           f"mavlink.heartbeat_timeout_s ({cfg.mavlink.heartbeat_timeout_s:g}), "
                           f"got {g.offboard_accept_timeout_s:g}")
     if g.hand_back_timeout_s <= cfg.mavlink.heartbeat_timeout_s:
-        # the same for the hand-back: a heartbeat must have had the time to show PX4's hold
+        # the same for the hand-back: a heartbeat (1 Hz from PX4) must have had the time to show PX4's hold
         raise ConfigError(f"{where}: guidance.hand_back_timeout_s: expected more than "
                           f"mavlink.heartbeat_timeout_s ({cfg.mavlink.heartbeat_timeout_s:g}), "
                           f"got {g.hand_back_timeout_s:g}")

@@ -302,7 +302,8 @@ class Daemon:
             self._offboard_request_task = self._spawn(self._request_offboard())
         if out.request_hand_back:  # the abort's top held: ask PX4 to hold while the stream goes on
             log.info("abort: asking PX4 to hold (AUTO_LOITER), streaming the hold until it does")
-            self._spawn(self._hand_back())
+            # resent while the stream waits for PX4 (guidance stops waiting after hand_back_timeout_s)
+            self._spawn(self._hand_back(self.cfg.guidance.hand_back_timeout_s))
         if out.state is ApproachState.IDLE:
             self._check_orphaned_offboard(inputs.autopilot, now)
         if self.recorder is not None:
@@ -353,12 +354,16 @@ class Daemon:
             self._t_offboard_request_ns = None  # once
             self._spawn(self._hand_back())
 
-    async def _hand_back(self) -> None:
+    async def _hand_back(self, timeout_s: float = 1.0) -> None:
+        """Ask PX4 for AUTO_LOITER if it may follow us, resending for up to ``timeout_s`` without an answer."""
         status = self.link.autopilot_status(self.clock())
         if self.px4_may_follow_us(status):
             self._t_offboard_request_ns = None  # handed back: nothing of ours left to clean up
-            ok = await self.link.request_mode(int(MainMode.AUTO), AUTO_LOITER_SUB_MODE, timeout_s=1.0)
-            log.info("approach ended: PX4 hold (AUTO_LOITER) %s", "accepted" if ok else "NOT acknowledged")
+            result = await self.link.request_mode_result(int(MainMode.AUTO), AUTO_LOITER_SUB_MODE,
+                                                         timeout_s=timeout_s)
+            answer = ("accepted" if result == MavResult.ACCEPTED else "NOT acknowledged" if result is None
+                      else f"REFUSED (MAV_RESULT {result})")
+            log.info("PX4 hold (AUTO_LOITER) %s", answer)
 
     async def _request_offboard(self) -> None:
         result = await self.link.request_mode_result(int(MainMode.OFFBOARD), 0, timeout_s=1.0)

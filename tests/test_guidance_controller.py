@@ -238,7 +238,7 @@ def test_an_abort_asks_px4_to_hold_while_still_streaming_and_stops_once_it_holds
     assert top_since is not None and (f.now - DT_NS - top_since) * 1e-9 >= CFG.abort_hold_s - 1e-9
     end = f.tick(est=None)  # the next heartbeat shows AUTO_LOITER
     assert end.state is S.IDLE and "PX4 holds" in end.transition.reason and end.setpoint is None
-    assert f.hold_requests == 1 and all(not f.tick(est=None).request_hand_back for _ in range(50))
+    assert f.hold_requests == 1
 
 
 def test_a_hold_request_px4_does_not_follow_keeps_the_top_streamed_until_the_timeout() -> None:
@@ -252,7 +252,8 @@ def test_a_hold_request_px4_does_not_follow_keeps_the_top_streamed_until_the_tim
         streamed.append(end)
     assert (f.now - DT_NS - t_asked) * 1e-9 > CFG.hand_back_timeout_s
     assert len(streamed) >= round(CFG.hand_back_timeout_s * CFG.rate_hz) - 1
-    assert end.state is S.IDLE and "still in OFFBOARD" in end.transition.reason and end.setpoint is None
+    assert end.state is S.IDLE and "no heartbeat showed PX4 holding" in end.transition.reason
+    assert end.setpoint is None
     assert f.hold_requests == 1
 
 

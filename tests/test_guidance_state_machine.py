@@ -328,7 +328,22 @@ def test_after_the_hold_request_the_stream_goes_on_until_px4_holds_or_the_timeou
     limit = asked + round(CFG.hand_back_timeout_s * SEC)
     assert next_state(S.ABORT, waiting, limit, CFG).state is S.ABORT
     tr = next_state(S.ABORT, dataclasses.replace(waiting, autopilot=ap(now=limit)), limit + 1, CFG)
-    assert tr.state is S.IDLE and "still in OFFBOARD" in tr.reason
+    assert tr.state is S.IDLE and "no heartbeat showed PX4 holding" in tr.reason
+
+
+def test_only_a_heartbeat_after_the_hold_request_showing_auto_loiter_counts_as_px4_holding() -> None:
+    asked = NOW - SEC
+    acked_only = dataclasses.replace(  # OFFBOARD known from PX4's ACK alone: the exits above do not fire
+        nominal(S.ABORT), t_abort_top_since_ns=NOW - 5 * SEC, t_hand_back_requested_ns=asked,
+        offboard_acked_only=True, t_offboard_requested_ns=NOW - round(0.5 * SEC), arm_mode=(4, 3))
+    before = dataclasses.replace(acked_only, autopilot=dataclasses.replace(LOITER, t_ns=asked))
+    assert next_state(S.ABORT, before, NOW, CFG).state is S.ABORT, "a heartbeat sent before the request"
+    after = dataclasses.replace(acked_only, autopilot=dataclasses.replace(LOITER, t_ns=asked + 1))
+    assert "PX4 holds (AUTO_LOITER)" in next_state(S.ABORT, after, NOW, CFG).reason
+    # any other mode is not our hold: a pilot's switch ends the approach as a take-over
+    pilot = dataclasses.replace(after, autopilot=ap(now=asked + 1, mode=POSCTL), offboard_acked_only=False)
+    tr = next_state(S.ABORT, pilot, NOW, CFG)
+    assert tr.state is S.IDLE and "left OFFBOARD" in tr.reason and "holds" not in tr.reason
 
 
 def test_an_estimate_that_jumped_from_the_sleeve_being_approached_is_a_target_problem() -> None:

@@ -21,9 +21,11 @@ An abort goes to ABORT (climb clear, hold, hand back) once OFFBOARD was reached 
 in OFFBOARD before its 1 Hz heartbeat says so); only when OFFBOARD was never requested, or was refused,
 does it go straight to IDLE: we were never in control, so there is nothing to climb and the stream stops.
 The hand-back keeps the stream: after ``abort_hold_s`` at the top, guidance asks PX4 to hold (AUTO_LOITER)
-and goes on streaming the top until a heartbeat received after that request shows PX4 out of OFFBOARD
-("abort complete: PX4 holds"), or ``hand_back_timeout_s`` has passed (then the stream stops and PX4's own
-offboard-loss failsafe acts): a lost or refused mode request never leaves PX4 in OFFBOARD without setpoints.
+and goes on streaming the top until a heartbeat received after that request shows PX4 in AUTO_LOITER
+("abort complete: PX4 holds"; any other mode change ends it through the exits above), or until
+``hand_back_timeout_s`` has passed (then the stream stops and, should PX4 still be in OFFBOARD, its own
+offboard-loss failsafe acts): a mode change delayed by less than ``hand_back_timeout_s`` (lost commands,
+resent meanwhile) no longer leaves PX4 in OFFBOARD without setpoints; a refused one still does.
 The approach may be armed only while PX4 holds position itself (POSCTL or AUTO_LOITER, ``ARMABLE_MODES``)
 and the vehicle hovers (slower than ``arm_max_speed_mps``); until OFFBOARD is requested it must stay within
 ``arm_max_drift_m`` of the arming position at that speed (``drift_problem``), else the approach ends: the
@@ -66,6 +68,7 @@ OFFBOARD_ACCEPT_TIMEOUT_S = 3.0
 MAV_LANDED_STATE_IN_AIR = 2  # MAV_LANDED_STATE_IN_AIR
 # (PX4 custom main mode, sub mode) the approach may be armed in: the vehicle holds its position by itself.
 ARMABLE_MODES = frozenset({(3, 0), (4, 3)})  # POSCTL, AUTO_LOITER (px4.MainMode / px4.AutoSubMode)
+AUTO_LOITER_MODE = (4, 3)  # what the hand-back at the end of an abort asks PX4 for
 
 ACTIVE_STATES = frozenset(s for s in ApproachState if s is not ApproachState.IDLE)
 
@@ -290,7 +293,8 @@ def _common_exit(state: ApproachState, inputs: GuidanceInputs, now_ns: int,
     if ap_fresh and ap is not None:
         mode = ap.mode_name or str(ap.main_mode)
         asked = inputs.t_hand_back_requested_ns
-        if state is ApproachState.ABORT and asked is not None and ap.t_ns > asked and not ap.offboard:
+        if (state is ApproachState.ABORT and asked is not None and ap.t_ns > asked
+                and (ap.main_mode, ap.sub_mode) == AUTO_LOITER_MODE):
             return Transition(ApproachState.IDLE, f"abort complete: PX4 holds ({mode}), stopping the setpoint "
                                                   "stream")
         if seen and not ap.offboard:
@@ -390,8 +394,8 @@ def next_state(state: ApproachState, inputs: GuidanceInputs, now_ns: int, cfg: G
             asked = inputs.t_hand_back_requested_ns
             if asked is not None and _age_s(now_ns, asked) > cfg.hand_back_timeout_s:
                 return Transition(ApproachState.IDLE,
-                                  f"abort complete: PX4 still in OFFBOARD {cfg.hand_back_timeout_s:g} s after "
-                                  "the hold request, stopping the setpoint stream")
+                                  f"abort complete: no heartbeat showed PX4 holding {cfg.hand_back_timeout_s:g} s "
+                                  "after the hold request, stopping the setpoint stream")
             return stay
         case _:
             assert_never(state)
