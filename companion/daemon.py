@@ -8,7 +8,7 @@ Tasks (one ``asyncio.TaskGroup`` owns them all):
 - guidance: a fixed-rate tick (``guidance.rate_hz``) running the pure ``guidance_step`` and streaming its
   setpoint; it never awaits perception or the camera, so neither can stall the stream;
 - watchdog: sd_notify WATCHDOG=1 only while the guidance tick runs and, when no approach is active, the camera
-  delivers and no inference hangs (``watchdog_problem``); STATUS= the state.
+  delivers, no inference hangs and perception finishes frames (``watchdog_problem``); STATUS= the state.
 
 A crash in the camera or perception task is logged and restarted; meanwhile frames go stale and guidance
 holds, then aborts. A crash in the guidance tick itself stops streaming and asks PX4 to hold (AUTO_LOITER),
@@ -88,10 +88,12 @@ class DaemonStats:
 WATCHDOG_TICK_S = 1.0  # the guidance tick must have run this recently
 WATCHDOG_CAMERA_S = 10.0  # while IDLE: a frame this recently (a camera gone for good is a restart)
 WATCHDOG_INFERENCE_S = 10.0  # one perception call longer than this is a hang (a stuck runtime or driver)
+WATCHDOG_PERCEPTION_S = 30.0  # while IDLE and frames arrive: one processed this recently (else perception fails
+# on every frame, e.g. a detector raising: the task restarts with back-off, but only a restart can clear it)
 
 
 def watchdog_problem(now: float, last_tick: float, last_camera: float, perception_busy_since: float | None,
-                     state: ApproachState) -> str | None:
+                     state: ApproachState, last_processed: float) -> str | None:
     """Why the watchdog must be withheld now, or None (healthy). Pure.
 
     During an approach only a stuck guidance tick withholds it: camera or perception trouble makes guidance
@@ -105,6 +107,8 @@ def watchdog_problem(now: float, last_tick: float, last_camera: float, perceptio
         return f"camera: no frame for {now - last_camera:.1f} s"
     if perception_busy_since is not None and now - perception_busy_since >= WATCHDOG_INFERENCE_S:
         return f"perception: one frame has taken {now - perception_busy_since:.1f} s (stuck)"
+    if now - last_processed >= WATCHDOG_PERCEPTION_S:
+        return f"perception: no frame processed for {now - last_processed:.1f} s while frames arrive (failing)"
     return None
 
 
@@ -138,6 +142,7 @@ class Daemon:
         self._watchdog_checks = 0
         self._last_camera_wall = 0.0
         self._perception_busy_since: float | None = None  # wall time the current inference began
+        self._last_processed_wall = 0.0  # wall time perception last finished a frame
         # (frame t_ns, arrival) of the newest perception result that has not reached a setpoint yet
         self._awaiting_setpoint_for: tuple[int, int] | None = None
         self._tg: asyncio.TaskGroup | None = None
@@ -155,7 +160,7 @@ class Daemon:
         self.link.set_command_handler(self._on_command)
         status = 0
         # the camera gets WATCHDOG_CAMERA_S from the start for its first frame (not "no frame since boot")
-        self._last_camera_wall = time.monotonic()
+        self._last_camera_wall = self._last_processed_wall = time.monotonic()  # (and perception its first)
         async with asyncio.TaskGroup() as tg:
             self._tg = tg
             workers = [tg.create_task(self._supervise("camera", self._camera_loop, lambda: self.stats.frames)),
@@ -237,6 +242,7 @@ class Daemon:
             self._awaiting_setpoint_for = (frame.t_ns, arrival_ns)
             st = self.stats
             st.frames_processed += 1
+            self._last_processed_wall = time.monotonic()
             st.infer_ms.append(res.infer_ms)
             st.detections += bool(res.boxes)
             st.observations += res.observation is not None
@@ -401,7 +407,8 @@ class Daemon:
                 self._log_stats()
             self._watchdog_checks += 1
             problem = watchdog_problem(now, self._last_tick_wall, self._last_camera_wall,
-                                       self._perception_busy_since, self.guidance.state)
+                                       self._perception_busy_since, self.guidance.state,
+                                       self._last_processed_wall)
             if problem is None:
                 self.notifier.watchdog()
             else:

@@ -263,19 +263,27 @@ def test_px4_may_follow_us_until_a_heartbeat_after_our_request_says_otherwise():
 
 
 def test_the_watchdog_is_withheld_only_for_what_a_restart_fixes():
-    from companion.daemon import WATCHDOG_CAMERA_S, WATCHDOG_INFERENCE_S, watchdog_problem
+    from companion.daemon import (
+        WATCHDOG_CAMERA_S,
+        WATCHDOG_INFERENCE_S,
+        WATCHDOG_PERCEPTION_S,
+        watchdog_problem,
+    )
 
     now, ok = 1000.0, 999.9
-    assert watchdog_problem(now, ok, ok, None, ApproachState.IDLE) is None
-    assert "guidance tick" in (watchdog_problem(now, now - 2.0, ok, None, ApproachState.HOLD) or "")
-    # camera gone or inference stuck: a restart while IDLE, but never during an approach (guidance holds,
-    # aborts and hands PX4 back; SIGABRT/SIGKILL from systemd would cut that short)
+    assert watchdog_problem(now, ok, ok, None, ApproachState.IDLE, ok) is None
+    assert "guidance tick" in (watchdog_problem(now, now - 2.0, ok, None, ApproachState.HOLD, ok) or "")
+    # camera gone, inference stuck or failing on every frame: a restart while IDLE, but never during an
+    # approach (guidance holds, aborts and hands PX4 back; SIGABRT/SIGKILL from systemd would cut that short)
     cam_gone = now - WATCHDOG_CAMERA_S - 1
     stuck = now - WATCHDOG_INFERENCE_S - 1
-    assert "camera" in (watchdog_problem(now, ok, cam_gone, None, ApproachState.IDLE) or "")
-    assert "stuck" in (watchdog_problem(now, ok, ok, stuck, ApproachState.IDLE) or "")
+    failing = now - WATCHDOG_PERCEPTION_S
+    assert "camera" in (watchdog_problem(now, ok, cam_gone, None, ApproachState.IDLE, ok) or "")
+    assert "stuck" in (watchdog_problem(now, ok, ok, stuck, ApproachState.IDLE, ok) or "")
+    assert "failing" in (watchdog_problem(now, ok, ok, None, ApproachState.IDLE, failing) or "")
+    assert watchdog_problem(now, ok, ok, None, ApproachState.IDLE, failing + 0.1) is None  # a slow detector
     for state in (ApproachState.HOVER_IDENTIFY, ApproachState.HOLD, ApproachState.ABORT):
-        assert watchdog_problem(now, ok, cam_gone, stuck, state) is None
+        assert watchdog_problem(now, ok, cam_gone, stuck, state, failing) is None
 
 
 @pytest.mark.parametrize(("end", "rc", "said"), [
