@@ -13,22 +13,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
 from rbyolo import ModelSpec, OBBModel  # noqa: E402
 from widen import main, widen  # noqa: E402
 
+try:  # tests/ may or may not be a package
+    from tests.fixtures.rbyolo_fixtures import trained_like
+except ImportError:
+    from fixtures.rbyolo_fixtures import trained_like  # type: ignore[no-redef]
+
 torch.set_num_threads(1)
 
 
 def _trained_like(spec: ModelSpec) -> OBBModel:
-    """A model with non-trivial BatchNorm statistics and affine parameters, as after training."""
-    torch.manual_seed(0)
-    m = OBBModel(spec)
-    with torch.no_grad():
-        for mod in m.modules():
-            if isinstance(mod, torch.nn.BatchNorm2d):
-                mod.weight.uniform_(0.5, 1.5)
-                mod.bias.uniform_(-0.2, 0.2)
-                assert mod.running_mean is not None and mod.running_var is not None
-                mod.running_mean.uniform_(-0.1, 0.1)
-                mod.running_var.uniform_(0.5, 2.0)
-    return m
+    return trained_like(spec)
 
 
 SPEC = ModelSpec(block="rep", width=0.125, depth=0.33, head_ch=32)

@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from rbyolo import ModelSpec, OBBModel
 
-__all__ = ["export_model", "load_checkpoint", "main"]
+__all__ = ["export_model", "load_checkpoint", "main", "save_init_checkpoint"]
 
 
 def load_checkpoint(path: str | Path) -> tuple[OBBModel, dict[str, Any]]:
@@ -34,6 +34,15 @@ def load_checkpoint(path: str | Path) -> tuple[OBBModel, dict[str, Any]]:
     model.load_state_dict(ck["ema"] if ck.get("ema") is not None else ck["model"])
     model.eval()
     return model, ck
+
+
+def save_init_checkpoint(model: OBBModel, out: str | Path, info: dict[str, Any]) -> Path:
+    """A checkpoint ``train_detector.py --init`` (and ``load_checkpoint``) takes: the weights as model and EMA."""
+    sd = model.state_dict()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"spec": model.spec.to_dict(), "model": sd, "ema": sd, "info": info}, out)
+    return out
 
 
 def export_model(

@@ -35,6 +35,7 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from export_onnx import save_init_checkpoint
 from rbyolo import CBS, ModelSpec, OBBModel, RepConv
 
 __all__ = ["fused_from_onnx", "main", "unfuse"]
@@ -223,14 +224,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"training-mode class logits vs eval-mode (batch statistics of 8 crops): max |diff| {d_train:.3f}")
     if d_fused > 1e-2:
         raise SystemExit(f"{args.onnx}: the unfused model does not reproduce the export (max |diff| {d_fused:.3g})")
-    sd = model.state_dict()
     info = {
         "unfused_from": str(args.onnx),
         "calibration": f"{args.calib}: {len(crops)} crops of {args.crop} from {args.n} frames, seed {args.seed}",
     }
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"spec": model.spec.to_dict(), "model": sd, "ema": sd, "info": info}, args.out)
-    print(f"wrote {args.out}")
+    print(f"wrote {save_init_checkpoint(model, args.out, info)}")
     return 0
 
 

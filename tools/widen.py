@@ -26,6 +26,7 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from export_onnx import save_init_checkpoint
 from rbyolo import CBS, SPPF, ModelSpec, OBBModel, RepBlock, RepConv
 
 __all__ = ["main", "widen"]
@@ -185,10 +186,8 @@ def main(argv: list[str] | None = None) -> int:
     model = OBBModel(ModelSpec(**ck["spec"]))
     model.load_state_dict(ck["ema"] if ck.get("ema") is not None else ck["model"])
     wide = widen(model.eval(), args.width, args.head_ch)
-    sd = wide.state_dict()
     info = {**ck.get("info", {}), "widened_from": str(args.ckpt), "widened_spec": ck["spec"]}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"spec": wide.spec.to_dict(), "model": sd, "ema": sd, "info": info}, args.out)
+    save_init_checkpoint(wide, args.out, info)
     print(f"{args.ckpt} ({ck['spec']['width']}/{ck['spec']['head_ch']}) -> {args.out} ({args.width}/{args.head_ch})")
     return 0
 
