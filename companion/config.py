@@ -139,8 +139,8 @@ class GuidanceConfig:
     abort_climb_m: float = _f(3.0, 0.0, 50.0, doc="abort climbs to this height above the last estimate")
     abort_hold_s: float = _f(3.0, 0.0, 600.0, doc="ABORT holds its top this long, then asks PX4 to hold "
                              "(AUTO_LOITER) while still streaming")
-    hand_back_timeout_s: float = _f(3.0, 1.5, 30.0, doc="ABORT stops streaming once a heartbeat shows PX4 out of "
-                                    "OFFBOARD, or this long after asking it to hold (then PX4's offboard-loss "
+    hand_back_timeout_s: float = _f(3.0, 1.5, 30.0, doc="ABORT stops streaming once a heartbeat shows PX4 in "
+                                    "AUTO_LOITER, or this long after asking it to hold (then PX4's offboard-loss "
                                     "failsafe takes over)")
 
 

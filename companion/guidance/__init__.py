@@ -43,7 +43,7 @@ estimate that jumped more than ``max_target_jump_m`` / ``max_target_jump_deg`` f
 ``adjust_timeout_s``, link lost (``link_timeout_s``) or operator abort -> ABORT. ABORT holds
 ``target_lost_hold_s``, climbs to ``abort_climb_m`` above the last estimate (never descends), holds
 ``abort_hold_s``, then asks PX4 to hold (``out.request_hand_back``: the daemon sends DO_SET_MODE AUTO_LOITER) and
-keeps streaming the top until a heartbeat shows PX4 out of OFFBOARD or ``hand_back_timeout_s`` has passed,
+keeps streaming the top until a heartbeat shows PX4 in AUTO_LOITER or ``hand_back_timeout_s`` has passed,
 then IDLE (stream stops). Leaving OFFBOARD once
 reached (a PX4 ACK accepting it, or a heartbeat showing it), or disarming -> IDLE at once; a new ARM is needed
 to start again. An abort before OFFBOARD was requested (or after PX4 refused it) goes to IDLE instead of ABORT.
