@@ -14,7 +14,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
 
 from export_onnx import export_model, load_checkpoint  # noqa: E402
 from rbyolo import ModelSpec, OBBModel, RepConv  # noqa: E402
-from unfuse import fused_from_onnx, main, unfuse  # noqa: E402
+from unfuse import _calibration_batches, fused_from_onnx, main, unfuse  # noqa: E402
 
 try:  # tests/ may or may not be a package
     from tests.fixtures.rbyolo_fixtures import trained_like
@@ -117,7 +117,14 @@ def test_the_command_writes_a_checkpoint_the_trainer_and_exporter_load(tmp_path:
     assert ck["info"]["unfused_from"] == str(path)
     x = torch.rand(1, 3, 384, 640)
     with torch.no_grad():
-        assert torch.allclose(m(x), _trained_like()(x), atol=1e-3, rtol=1e-5)
+        assert torch.allclose(m(x), _trained_like()(x), atol=1e-4, rtol=1e-5)
+    # what is saved is exactly the calibrated model: the command's checks must not change it (a training-mode
+    # forward would move BN's running statistics)
+    crops, _ = _calibration_batches(data, 3, 4, 384, 0)
+    want = unfuse(fused_from_onnx(path), crops, 0).state_dict()
+    got = m.state_dict()
+    assert want.keys() == got.keys()
+    assert all(torch.equal(want[k], got[k]) for k in want), [k for k in want if not torch.equal(want[k], got[k])][:3]
 
 
 def test_the_command_says_which_directory_has_no_images(tmp_path: Path) -> None:

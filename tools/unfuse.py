@@ -25,6 +25,7 @@ statistics) are from eval-mode ones.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import sys
 from pathlib import Path
@@ -197,7 +198,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     try:
         fused = fused_from_onnx(args.onnx)
     except (ValueError, OSError) as e:
@@ -211,12 +211,9 @@ def main(argv: list[str] | None = None) -> int:
     with torch.no_grad():
         ref = np.concatenate([sess.run(None, {"images": x[i : i + 1].numpy()})[0] for i in range(min(8, len(x)))])
         got = model.eval()(x[: len(ref)]).numpy()
-        refit = OBBModel(model.spec)
-        refit.load_state_dict(model.state_dict())
-        again = refit.eval().fuse()(x[: len(ref)]).numpy()
-        tr = model.train()(crops[:8])
-        model.eval()
+        again = copy.deepcopy(model).eval().fuse()(x[: len(ref)]).numpy()
         ev = model.head.raw(model.features(crops[:8]))
+        tr = copy.deepcopy(model).train()(crops[:8])  # (moves BN's running statistics: on a copy)
     d_eval = float(np.abs(got - ref).max())
     d_fused = float(np.abs(again - ref).max())
     d_train = float((tr["cls"] - ev["cls"]).abs().max())
