@@ -67,8 +67,8 @@ __all__ = [
 OFFBOARD_ACCEPT_TIMEOUT_S = 3.0
 MAV_LANDED_STATE_IN_AIR = 2  # MAV_LANDED_STATE_IN_AIR
 # (PX4 custom main mode, sub mode) the approach may be armed in: the vehicle holds its position by itself.
-ARMABLE_MODES = frozenset({(3, 0), (4, 3)})  # POSCTL, AUTO_LOITER (px4.MainMode / px4.AutoSubMode)
-AUTO_LOITER_MODE = (4, 3)  # what the hand-back at the end of an abort asks PX4 for
+AUTO_LOITER_MODE = (4, 3)  # (px4.MainMode.AUTO, px4.AutoSubMode.LOITER): what the abort's hand-back asks for
+ARMABLE_MODES = frozenset({(3, 0), AUTO_LOITER_MODE})  # POSCTL, AUTO_LOITER
 
 ACTIVE_STATES = frozenset(s for s in ApproachState if s is not ApproachState.IDLE)
 
