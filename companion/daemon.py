@@ -92,6 +92,28 @@ WATCHDOG_PERCEPTION_S = 30.0  # while IDLE and frames arrive: one processed this
 # on every frame, e.g. a detector raising: the task restarts with back-off, but only a restart can clear it)
 
 
+# An arm command needs working perception now (else it is refused, DENIED with the reason, rather than
+# accepted into a HOVER_IDENTIFY that can only time out): a camera frame within ``guidance.frame_stale_s``
+# (what guidance itself requires of every tick) and a frame processed within ARM_PERCEPTION_S.
+ARM_PERCEPTION_S = 2.0
+
+
+def arm_perception_refusal(now_ns: int, t_last_frame_ns: int | None, t_last_processed_ns: int | None,
+                           frame_stale_s: float) -> str | None:
+    """Why camera or perception rule out arming now (the daemon's clock, ns), or None. Pure."""
+    if t_last_frame_ns is None:
+        return "no camera frames"
+    frame_age_s = (now_ns - t_last_frame_ns) / 1e9
+    if frame_age_s > frame_stale_s:
+        return f"camera frames stale ({frame_age_s:.2f} s old)"
+    if t_last_processed_ns is None:
+        return "perception has not finished a frame yet"
+    processed_age_s = (now_ns - t_last_processed_ns) / 1e9
+    if processed_age_s > ARM_PERCEPTION_S:
+        return f"perception failing: no frame processed for {processed_age_s:.1f} s"
+    return None
+
+
 def watchdog_problem(now: float, last_tick: float, last_camera: float, perception_busy_since: float | None,
                      state: ApproachState, last_processed: float) -> str | None:
     """Why the watchdog must be withheld now, or None (healthy). Pure.
@@ -143,6 +165,7 @@ class Daemon:
         self._last_camera_wall = 0.0
         self._perception_busy_since: float | None = None  # wall time the current inference began
         self._last_processed_wall = 0.0  # wall time perception last finished a frame
+        self._t_last_processed_ns: int | None = None  # the same on self.clock (the arm check)
         # (frame t_ns, arrival) of the newest perception result that has not reached a setpoint yet
         self._awaiting_setpoint_for: tuple[int, int] | None = None
         self._tg: asyncio.TaskGroup | None = None
@@ -243,6 +266,7 @@ class Daemon:
             st = self.stats
             st.frames_processed += 1
             self._last_processed_wall = time.monotonic()
+            self._t_last_processed_ns = self.clock()
             st.infer_ms.append(res.infer_ms)
             st.detections += bool(res.boxes)
             st.observations += res.observation is not None
@@ -455,8 +479,9 @@ class Daemon:
         now = self.clock()
         refusal = entry_refusal(GuidanceInputs(t_state_entered_ns=now, autopilot=self.link.autopilot_status(now),
                                                vehicle=self.link.vehicle_state_latest()), now, self.cfg.guidance)
-        if refusal is None and self._t_last_frame_ns is None:
-            refusal = "no camera frames"
+        if refusal is None:
+            refusal = arm_perception_refusal(now, self._t_last_frame_ns, self._t_last_processed_ns,
+                                             self.cfg.guidance.frame_stale_s)
         if refusal is not None:
             log.info("arm refused: %s", refusal)
             return int(MavResult.DENIED), refusal

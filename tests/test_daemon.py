@@ -27,13 +27,18 @@ from companion.systemd import Notifier
 
 
 class CrashingDetector:
-    """A detector whose every call fails, as a broken model or driver would."""
+    """A detector whose every call fails once ``failing`` (from the start by default), as a broken model or
+    driver would; until then it sees nothing."""
 
-    calls = 0
+    def __init__(self, failing: bool = True) -> None:
+        self.failing = failing
+        self.calls = 0
 
     def detect(self, frame: RGBDFrame) -> list[OrientedBox]:
         self.calls += 1
-        raise RuntimeError("detector blew up")
+        if self.failing:
+            raise RuntimeError("detector blew up")
+        return []
 
 
 class GuidanceThatCrashes(Guidance):
@@ -78,8 +83,8 @@ async def _bench(cfg: Config, detector_kind: str, guidance_cls: type[Guidance] =
     scene = SceneSpec.from_run(run)
     renderer = Renderer(scene, seed=1)
     poses = PoseLog(vehicle.true_pose)
-    detector = CrashingDetector() if detector_kind == "crash" else OracleDetector(
-        scene, poses, __import__("numpy").asarray(cfg.camera.R_body_cam), (0.0, 0.0, 0.0))
+    detector = CrashingDetector(failing=detector_kind == "crash") if detector_kind.startswith("crash") else (
+        OracleDetector(scene, poses, __import__("numpy").asarray(cfg.camera.R_body_cam), (0.0, 0.0, 0.0)))
     behind_ns = round(camera_clock_behind_s * 1e9)
 
     def camera_clock() -> int:  # a camera on another clock (a recording's), behind ours
@@ -105,7 +110,10 @@ async def _bench(cfg: Config, detector_kind: str, guidance_cls: type[Guidance] =
             # PX4's first heartbeat may come up to 1 s (its period) after the link opened: arm once it has
             while link.autopilot_status(time.monotonic_ns()) is None:
                 await asyncio.sleep(0.02)
-            out["arm"] = (await gcs.send_approach(True)).result
+            ack = await gcs.send_approach(True)
+            out["arm"], out["arm_ack"] = ack.result, ack
+            if detector_kind == "crash_after_arm":
+                detector.failing = True  # type: ignore[union-attr]
             await asyncio.sleep(run_for_s)
         stop.set()
 
@@ -122,11 +130,21 @@ async def _bench(cfg: Config, detector_kind: str, guidance_cls: type[Guidance] =
     return out
 
 
-def test_a_crashing_detector_is_restarted_and_the_approach_ends_without_an_estimate(caplog):
+def test_an_arm_command_while_the_detector_fails_is_refused_naming_perception():
+    out = asyncio.run(_bench(Config(), "crash", arm_after_s=2.0, run_for_s=1.0))
+    daemon: Daemon = out["daemon"]  # type: ignore[assignment]
+    ep: VehicleEndpoint = out["endpoint"]  # type: ignore[assignment]
+    assert out["arm"] == MavResult.DENIED, out.get("arm_ack")
+    assert "perception" in str(out["arm_ack"]), out["arm_ack"]
+    assert daemon.stats.setpoints == 0 and daemon.stats.states == []  # never left IDLE, never streamed
+    assert all(m.main_mode != int(MainMode.OFFBOARD) for m in ep.mode_log)
+
+
+def test_a_detector_crashing_mid_approach_is_restarted_and_the_approach_ends_without_an_estimate(caplog):
     cfg = Config()
     cfg = dataclasses.replace(cfg, guidance=dataclasses.replace(cfg.guidance, identify_timeout_s=3.0))
     with caplog.at_level(logging.ERROR, logger="companion.daemon"):
-        out = asyncio.run(_bench(cfg, "crash", run_for_s=12.0))
+        out = asyncio.run(_bench(cfg, "crash_after_arm", run_for_s=12.0))
     daemon: Daemon = out["daemon"]  # type: ignore[assignment]
     assert out["arm"] == MavResult.ACCEPTED
     assert out["status"] == 0
@@ -284,6 +302,21 @@ def test_the_watchdog_is_withheld_only_for_what_a_restart_fixes():
     assert watchdog_problem(now, ok, ok, None, ApproachState.IDLE, failing + 0.1) is None  # a slow detector
     for state in (ApproachState.HOVER_IDENTIFY, ApproachState.HOLD, ApproachState.ABORT):
         assert watchdog_problem(now, ok, cam_gone, stuck, state, failing) is None
+
+
+def test_arming_needs_fresh_frames_and_working_perception():
+    from companion.daemon import ARM_PERCEPTION_S, arm_perception_refusal
+
+    s = 10**9
+    now = 100 * s
+    assert arm_perception_refusal(now, now - s // 10, now - s // 5, 0.5) is None
+    assert arm_perception_refusal(now, None, None, 0.5) == "no camera frames"
+    assert "stale (0.60 s old)" in (arm_perception_refusal(now, now - 6 * s // 10, now, 0.5) or "")
+    assert arm_perception_refusal(now, now - s // 2, now, 0.5) is None  # the limit itself is still fresh
+    assert "not finished a frame" in (arm_perception_refusal(now, now, None, 0.5) or "")
+    late = now - round((ARM_PERCEPTION_S + 0.5) * s)
+    assert "no frame processed for 2.5 s" in (arm_perception_refusal(now, now, late, 0.5) or "")
+    assert arm_perception_refusal(now, now, now - round(ARM_PERCEPTION_S * s), 0.5) is None
 
 
 @pytest.mark.parametrize(("end", "rc", "said"), [

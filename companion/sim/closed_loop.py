@@ -160,9 +160,9 @@ async def _run_one(run: Run, cfg: Config, detector: BoxDetector | str, record_pa
     async def monitor() -> None:
         nonlocal min_clear, t_arm, t_hold, docked
         async with GcsClient(f"udpout:127.0.0.1:{port_gcs}") as gcs:
-            # wait until the daemon sees frames and the autopilot, as an operator would
-            while not (daemon.ready.is_set() and link.autopilot_status() is not None
-                       and link.vehicle_state_latest() is not None):
+            # wait until the daemon sees frames, has processed one and sees the autopilot, as an operator would
+            while not (daemon.ready.is_set() and daemon.stats.frames_processed > 0
+                       and link.autopilot_status() is not None and link.vehicle_state_latest() is not None):
                 await asyncio.sleep(0.05)
                 if time.monotonic() - t0 > 20.0:
                     log.error("%s: daemon never became ready", run.name)
