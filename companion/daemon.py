@@ -354,7 +354,7 @@ class Daemon:
         self.notifier.status(f"approach {after.name}")
         task = self._offboard_request_task
         if after is not ApproachState.HOVER_IDENTIFY and task is not None and not task.done():
-            # never let a resend of the request switch PX4 to OFFBOARD after we stopped wanting it
+            # the approach no longer wants OFFBOARD: stop waiting for the answer (the link never resends it)
             task.cancel()
         if before is ApproachState.ABORT and after is ApproachState.IDLE:
             # the stream stops: if PX4 may still follow us (the hold request of ``request_hand_back`` timed
@@ -385,7 +385,8 @@ class Daemon:
             self._spawn(self._hand_back())
 
     async def _hand_back(self, timeout_s: float = 1.0) -> None:
-        """Ask PX4 for AUTO_LOITER if it may follow us, resending for up to ``timeout_s`` without an answer."""
+        """Ask PX4 for AUTO_LOITER if it may follow us; without an answer, waiting up to ``timeout_s`` and
+        resending after each heartbeat that shows it has not taken effect (``MavLink.request_mode_result``)."""
         status = self.link.autopilot_status(self.clock())
         if self.px4_may_follow_us(status):
             self._t_offboard_request_ns = None  # handed back: nothing of ours left to clean up
@@ -502,7 +503,7 @@ class Daemon:
         """Stop streaming; if PX4 was following us, ask it to hold where it is."""
         self.link.set_command_handler(self._on_command_stopping)
         task = self._offboard_request_task
-        if task is not None and not task.done():  # no OFFBOARD resend may land after our AUTO_LOITER
+        if task is not None and not task.done():  # its answer must not start a hand-back beside ours
             task.cancel()
             with contextlib.suppress(BaseException):
                 await task

@@ -501,22 +501,33 @@ def _set_mode_requests(s: socket.socket, codec: Codec, window_s: float) -> int:
 
 
 @run_async
-async def test_an_unacknowledged_mode_request_is_resent_but_never_after_the_pilot_switched() -> None:
-    # (mode asked for, the mode a heartbeat shows after the first send or None, resends expected)
-    cases = [(MainMode.OFFBOARD, None, True), (MainMode.OFFBOARD, MainMode.ALTCTL, False),  # the pilot's switch
-             (MainMode.AUTO, MainMode.OFFBOARD, True)]  # a hand-back: OFFBOARD is our own request, not a pilot
-    for asked, seen, resent in cases:
+async def test_a_mode_request_is_resent_only_after_a_heartbeat_shows_nothing_changed() -> None:
+    """No ACK: a resend needs a heartbeat newer than the last send still showing the mode at the request (POSCTL
+    here) or OFFBOARD (ours); anything else ends resending for good; OFFBOARD itself is never resent."""
+    loiter = (MainMode.AUTO, int(AutoSubMode.LOITER))
+    P, OFF, A = (MainMode.POSCTL, 0), (MainMode.OFFBOARD, 0), (MainMode.ALTCTL, 0)
+    # (mode asked for, heartbeats PX4 sends after the first send (0.3 s apart), resends expected after each)
+    cases = [
+        ((MainMode.OFFBOARD, 0), [], []), ((MainMode.OFFBOARD, 0), [P, P], [0, 0]),  # never resent
+        (loiter, [], []),  # no heartbeat since: PX4 may have switched, or a pilot: wait
+        (loiter, [P, P], [1, 1]),  # still as at the request: lost, resent once per heartbeat
+        (loiter, [OFF], [1]),  # a hand-back from OFFBOARD (our own request, not a pilot's switch)
+        (loiter, [A, P], [0, 0]),  # the pilot's switch (and back): never again
+        (loiter, [loiter, P], [0, 0]),  # taken effect (its ACK lost): never again
+    ]
+    for asked, beats, resends in cases:
         async with MavLink.from_url("udpin:127.0.0.1:0") as link:
             s, ap = raw_sender(link.local_port(), system_id=1, component_id=1)
             with s:
-                s.send(_autopilot_heartbeat(ap, MainMode.POSCTL))
+                s.send(_autopilot_heartbeat(ap, *P))
                 assert await wait_until(lambda: link.autopilot_status() is not None)
-                sub = int(AutoSubMode.LOITER) if asked == MainMode.AUTO else 0
-                request = asyncio.create_task(link.request_mode_result(int(asked), sub, timeout_s=1.0))
+                request = asyncio.create_task(link.request_mode_result(int(asked[0]), asked[1], timeout_s=1.0))
                 first = await asyncio.to_thread(_set_mode_requests, s, ap, 0.1)  # the first send, no ACK
                 assert first == 1
-                if seen is not None:
-                    s.send(_autopilot_heartbeat(ap, seen))
-                later = await asyncio.to_thread(_set_mode_requests, s, ap, 1.1)
+                got = []
+                for mode in beats:
+                    s.send(_autopilot_heartbeat(ap, *mode))
+                    got.append(await asyncio.to_thread(_set_mode_requests, s, ap, 0.3))
+                rest = await asyncio.to_thread(_set_mode_requests, s, ap, max(0.0, 1.0 - 0.3 * len(beats)))
                 assert await request is None  # never acknowledged
-                assert (later >= 2) if resent else (later == 0), (asked, seen, later)
+                assert (got, rest) == (resends, 0), (asked, beats, got, rest)

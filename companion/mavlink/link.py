@@ -332,34 +332,41 @@ class MavLink:
         return await self.request_mode(int(MainMode.OFFBOARD), 0, timeout_s)
 
     async def request_mode(self, main_mode: int, sub_mode: int = 0, timeout_s: float = 1.0,
-                           resend_s: float = 0.25) -> bool:
+                           resend_s: float = 0.05) -> bool:
         """``request_mode_result`` reduced to: True only for MAV_RESULT_ACCEPTED (False: refused or silent)."""
         return await self.request_mode_result(main_mode, sub_mode, timeout_s, resend_s) == MavResult.ACCEPTED
 
     async def request_mode_result(self, main_mode: int, sub_mode: int = 0, timeout_s: float = 1.0,
-                                  resend_s: float = 0.25) -> int | None:
+                                  resend_s: float = 0.05) -> int | None:
         """MAV_CMD_DO_SET_MODE(param1 = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 = main, param3 = sub).
 
-        Resent with an incremented confirmation every ``resend_s`` until an ACK comes or ``timeout_s`` passes,
-        but not once a heartbeat after the request shows that mode, or any other mode or arming change than the
-        one at the request (a pilot's switch is never overridden by a resend).
+        Without an ACK it is resent (incremented confirmation) only on evidence that it did not take effect and
+        that nobody else changed the mode: a heartbeat newer than the last send that still shows the mode and
+        arming at the request (or OFFBOARD while armed: only our own request puts PX4 there). Checked every
+        ``resend_s``, so a resend follows such a heartbeat within ``resend_s``; at 1 Hz heartbeats that is at
+        most one resend a second. Any other heartbeat (the mode asked for, or a pilot's switch) ends the
+        resending for good: a resend must never undo a pilot's switch, and PX4's state is unknown between
+        heartbeats (an earlier send may have switched it, a pilot may have switched since). OFFBOARD is never
+        resent: a lost request ends the approach (guidance's ``offboard_accept_timeout_s``), which is safe,
+        while a resend that lands after a pilot's switch (their heartbeat not yet here) would undo it.
         Returns the final MAV_RESULT (IN_PROGRESS keeps waiting), or None when no ACK came.
         """
         hb0 = self._hb
         target = encode_custom_mode(main_mode, sub_mode)
+        latest_send_hb = [hb0]  # the heartbeat that was the newest when we last sent
+        stopped = [main_mode == MainMode.OFFBOARD]
 
         def resend_ok() -> bool:
-            # A heartbeat newer than the request that shows the mode asked for, or any other change of mode or
-            # arming (the pilot took over), ends the resending: a resend must never undo a pilot's switch.
-            # OFFBOARD is not a pilot's switch (our own earlier request): handing back from it keeps resending.
             hb = self._hb
-            if hb is None or hb is hb0:
-                return True
-            if hb[2] == target:
+            if stopped[0] or hb is None or hb is latest_send_hb[0]:
+                return False  # no heartbeat since the last send: what PX4 did with it is not known yet
+            ours = decode_custom_mode(hb[2])[0] == MainMode.OFFBOARD and bool(hb[3])
+            unchanged = hb0 is not None and hb[2] == hb0[2] and hb[3] == hb0[3]
+            if hb[2] == target or not (ours or unchanged):
+                stopped[0] = True  # taken effect, or someone else changed the mode or arming: never again
                 return False
-            if decode_custom_mode(hb[2])[0] == MainMode.OFFBOARD and hb[3]:
-                return True  # not a pilot: only an offboard computer (our own request) puts PX4 in OFFBOARD
-            return not (hb0 is None or hb[2] != hb0[2] or hb[3] != hb0[3])
+            latest_send_hb[0] = hb
+            return True
 
         result = await self._command_autopilot(int(MavCmd.DO_SET_MODE),
                                                (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main_mode),
