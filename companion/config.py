@@ -111,7 +111,8 @@ class GuidanceConfig:
     max_speed_h_mps: float = _f(1.0, 0.05, 10.0)
     max_speed_v_mps: float = _f(0.5, 0.05, 5.0)
     max_yaw_rate_dps: float = _f(30.0, 1.0, 360.0)
-    final_descent_speed_mps: float = _f(0.2, 0.02, 5.0, doc="vertical speed limit of the altitude adjustment")
+    final_descent_speed_mps: float = _f(0.2, 0.02, 5.0,
+                                        doc="vertical speed limit of the altitude adjustment and the hold")
     offboard_warmup_s: float = _f(1.0, 0.1, 10.0, doc="stream this long before requesting OFFBOARD")
     arm_max_speed_mps: float = _f(0.5, 0.05, 5.0, doc="arm and request OFFBOARD only in a steady hover: "
                                   "the vehicle slower than this")

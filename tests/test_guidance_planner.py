@@ -214,6 +214,18 @@ def test_position_adjust_heads_for_the_mid_waypoint_and_altitude_adjust_for_the_
     assert aa is not None and aa.p_ned_m == (3.0, 0.0, -2.5)
 
 
+@pytest.mark.parametrize("state", [ApproachState.ALTITUDE_ADJUST, ApproachState.HOLD], ids=lambda s: s.name)
+def test_near_the_line_the_vertical_speed_is_the_final_descent_limit(state: ApproachState) -> None:
+    """The dock pose 0.25 m lower (the estimate settled): the step down is flown at final_descent_speed_mps,
+    in HOLD as in ALTITUDE_ADJUST, not at max_speed_v_mps."""
+    assert CFG.final_descent_speed_mps < CFG.max_speed_v_mps
+    last = Pose((3.0, 0.0, -2.0), 1.0)
+    sp = setpoint_for(state, _ctx(last=last, dock=Pose((3.0, 0.0, -1.75), 1.0)), 0, CFG)
+    assert sp is not None and sp.v_ned_mps is not None
+    assert 0.0 < sp.p_ned_m[2] - last.p_ned_m[2] <= CFG.final_descent_speed_mps * DT + 1e-9
+    assert sp.v_ned_mps[2] <= CFG.final_descent_speed_mps + 1e-9
+
+
 def test_abort_holds_first_then_climbs() -> None:
     early = setpoint_for(ApproachState.ABORT, _ctx(time_in_state_s=CFG.target_lost_hold_s - 0.01), 0, CFG)
     late = setpoint_for(ApproachState.ABORT, _ctx(time_in_state_s=CFG.target_lost_hold_s), 0, CFG)

@@ -242,7 +242,8 @@ def setpoint_for(state: ApproachState, ctx: SetpointContext, now_ns: int,
         case ApproachState.HOLD:
             if ctx.target_lost:
                 return _hold(ctx, now_ns, "hold: target lost, holding")
-            return _go(ctx.dock, ctx, now_ns, cfg, "hold: docked pose")
+            # a correction of the docked pose (a settling estimate) is flown as slowly as the descent to it
+            return _go(ctx.dock, ctx, now_ns, cfg, "hold: docked pose", final_descent=True)
         case ApproachState.ABORT:
             if ctx.time_in_state_s < cfg.target_lost_hold_s or ctx.abort_top is None:
                 return _hold(ctx, now_ns, "abort: holding")
