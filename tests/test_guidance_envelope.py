@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from companion.config import GuidanceConfig
@@ -23,8 +23,9 @@ def ctx(
     sleeve: tuple[float, float, float] | None = SLEEVE,
     vehicle: VehicleState | None = None,
     cfg: GuidanceConfig = CFG,
+    arm: tuple[float, float, float] = ARM,
 ) -> EnvelopeContext:
-    return EnvelopeContext(cfg, ARM, 0.5, sleeve, last, vehicle)
+    return EnvelopeContext(cfg, arm, 0.5, sleeve, last, vehicle)
 
 
 def sp(
@@ -160,11 +161,17 @@ def test_every_output_is_finite_inside_the_envelope_and_within_a_step(
         assert math.dist(out.p_ned_m, last.p_ned_m) <= CFG.max_step_m + 1e-9
 
 
-@given(near_vec, sleeves)
+short = st.floats(-12.0, 12.0, allow_nan=False)
+
+
+@given(st.tuples(short, short, near), sleeves, st.tuples(short, short, st.floats(-40.0, -1.0)))
+@example((-5.987847807301427, 0.0, -15.0), None, (2.840855920207959, 0.0, -15.0))  # arm + (p - arm) != p
 def test_a_setpoint_already_inside_is_never_touched(
-    p: tuple[float, float, float], sleeve: tuple[float, float, float] | None
+    p: tuple[float, float, float], sleeve: tuple[float, float, float] | None, arm: tuple[float, float, float]
 ) -> None:
-    c = ctx(sleeve=sleeve)
+    """Wherever the vehicle was armed (not only at the origin, where rounding cannot show): a setpoint inside
+    is passed bit for bit, and only one outside is modified."""
+    c = ctx(sleeve=sleeve, arm=arm)
     cand = Setpoint(0, p, 0.1)
     res = apply_envelope(cand, c)
     assert res.modified == (not inside_envelope(cand, c, tol_m=0.0))

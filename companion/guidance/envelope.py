@@ -79,12 +79,13 @@ def _clamp(p: Vec3, ctx: EnvelopeContext) -> Vec3:
     dx, dy = p[0] - ax, p[1] - ay
     dh = math.hypot(dx, dy)
     r = ctx.cfg.max_radius_m
-    if dh > r:
-        # a hair inside, so that rounding never leaves the clamped point outside
-        k = r / dh * (1.0 - 1e-12)
-        dx, dy = dx * k, dy * k
     z_min, z_max = envelope_bounds(ctx)
-    return (ax + dx, ay + dy, min(max(p[2], z_min), z_max))
+    z = min(max(p[2], z_min), z_max)
+    if dh <= r:  # inside: p itself (ax + (p - ax) can differ from p in the last bit)
+        return (p[0], p[1], z)
+    # a hair inside, so that rounding never leaves the clamped point outside
+    k = r / dh * (1.0 - 1e-12)
+    return (ax + dx * k, ay + dy * k, z)
 
 
 def _finite(xs: tuple[float, ...]) -> bool:
