@@ -67,6 +67,28 @@ def test_refinement_recovers_the_sleeve_box_and_trims_the_conductor(angle: float
     assert res.sleeve_depth_m == pytest.approx(3.0, abs=0.01)
 
 
+@pytest.mark.parametrize("quantised", [False, True], ids=["smooth", "mm"])
+@pytest.mark.parametrize("angle", [0.0, 0.3, math.pi / 2])
+def test_a_curved_sleeve_with_nothing_else_in_range_is_one_surface(angle: float, quantised: bool) -> None:
+    """Only the sleeve's round face (3 cm deep) and the conductor's have depth (the ground beyond range) and
+    there is no noise: k-means (k = 3) splits the sleeve's face into clusters of almost no spread, which must
+    merge back into the whole sleeve (they did not: 6 px of the 10 at angle 0)."""
+    _, truth = scene(angle=angle)  # the true box; the depth image is built below
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    across = (yy - 120.6) * math.cos(angle) - (xx - 160.3) * math.sin(angle)
+    along = (xx - 160.3) * math.cos(angle) + (yy - 120.6) * math.sin(angle)
+    d = np.zeros((H, W))
+    for half_px, depth_m, where in ((2.0, 0.012, np.abs(across) <= 2.0),
+                                    (5.0, 0.03, (np.abs(across) <= 5.0) & (np.abs(along) <= 50.0))):
+        d[where] = 3.0 - depth_m * np.sqrt(np.clip(1.0 - (across[where] / half_px) ** 2, 0.0, 1.0))
+    if quantised:
+        d = np.round(d * 1000.0) / 1000.0
+    res = refine_box(d.astype(np.float32), perturbed(truth), CFG)
+    assert res.refined, res.reason
+    assert abs(res.box.width_px - truth.width_px) < 0.6, (res.box.width_px, truth.width_px)
+    assert abs(res.box.length_px - truth.length_px) < 2.0
+
+
 def test_refinement_handles_depth_noise_and_holes() -> None:
     depth, truth = scene(noise_m=0.03, holes=0.1, seed=3)
     res = refine_box(depth, perturbed(truth), CFG)

@@ -12,7 +12,8 @@
    ``min_cluster_px`` pixels that also covers at least a fifth of the valid pixels of the coarse box's core
    (the central 60 % of its length and width); the paper takes the nearest cluster (algorithm 1) or the one
    under the box centre (text), this asks for both. Neighbouring clusters whose centres are closer than
-   3x the sum of their spreads (one surface split by k-means, e.g. a sleeve seen obliquely) are merged in.
+   3x the sum of their spreads, or than 1 cm + 0.5 % of the depth (one surface split by k-means: a sleeve
+   seen obliquely, or its curved face in smooth depth with nothing else in range), are merged in.
 4. Depth band: the sleeve's depth changes linearly along its axis when it is seen obliquely, so
    ``d = a + b * s`` (s along the coarse axis) is fitted to the cluster's pixels over the whole region
    (sleeve and conductor share the line; least squares with one robust re-fit) and only the cluster pixels
@@ -67,6 +68,7 @@ F64 = npt.NDArray[np.float64]
 _CORE_FRAC = 0.3  # half-extent of the core as a fraction of the coarse length / width
 _CORE_SUPPORT = 0.2  # fraction of the core's valid pixels the sleeve cluster must cover
 _SMOOTH = 5  # width-profile smoothing, slices
+_MERGE_M, _MERGE_FRAC = 0.01, 0.005  # depth clusters closer than this (1 cm + 0.5 % of depth) are one surface
 _BAND_M, _BAND_FRAC = 0.08, 0.04  # least half-width of the depth band around the sleeve's depth line
 _EDGE_WIN = 2  # r: edges taken over 2r+1 slices
 _GAP_FRAC = 0.06  # dips shorter than this fraction of the coarse length do not end the sleeve
@@ -253,13 +255,18 @@ def _refine_once(depth_m: npt.NDArray[np.floating], coarse: OrientedBox, cfg: Lo
             break
     if chosen < 0:
         return fallback("no near depth cluster under the coarse box", roi)
-    # merge neighbours that are the same surface split by k-means
+    # merge neighbours that are the same surface split by k-means: closer than three spreads, or than a few
+    # centimetres (a sleeve's own curvature): with only sleeve and conductor in range and smooth or quantised
+    # depth, k-means splits the curved surface into clusters of almost no spread that would never merge
+    def same_surface(i: int, j: int) -> bool:
+        gap = clusters.centres[j] - clusters.centres[i]
+        floor = _MERGE_M + _MERGE_FRAC * clusters.centres[i]
+        return bool(gap < max(3.0 * (clusters.stds[i] + clusters.stds[j]), floor))
+
     lo_i = hi_i = chosen
-    while hi_i + 1 < clusters.k and (clusters.centres[hi_i + 1] - clusters.centres[hi_i]
-                                     < 3.0 * (clusters.stds[hi_i + 1] + clusters.stds[hi_i])):
+    while hi_i + 1 < clusters.k and same_surface(hi_i, hi_i + 1):
         hi_i += 1
-    while lo_i - 1 >= 0 and (clusters.centres[lo_i] - clusters.centres[lo_i - 1]
-                             < 3.0 * (clusters.stds[lo_i] + clusters.stds[lo_i - 1])):
+    while lo_i - 1 >= 0 and same_surface(lo_i - 1, lo_i):
         lo_i -= 1
     # the sleeve cluster (merged), then a band around the sleeve's depth line: its depth changes along its
     # axis when it is seen obliquely, so d = a + b * s is fitted (least squares, one robust re-fit) on the
