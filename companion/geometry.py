@@ -37,12 +37,14 @@ R_BODY_CAM_DOWN: F64 = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1
 
 def wrap_pi(a: float) -> float:
     """Wrap an angle onto [-pi, pi)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
+    w = (a + math.pi) % (2.0 * math.pi) - math.pi
+    return -math.pi if w >= math.pi else w  # rounding can land on +pi (a hair below -pi): fold it back
 
 
 def wrap_half_pi(a: float) -> float:
     """Wrap an undirected (modulo pi) angle onto [-pi/2, pi/2)."""
-    return (a + math.pi / 2.0) % math.pi - math.pi / 2.0
+    w = (a + math.pi / 2.0) % math.pi - math.pi / 2.0
+    return -math.pi / 2.0 if w >= math.pi / 2.0 else w  # as in ``wrap_pi``
 
 
 def rot_z(yaw_rad: float) -> F64:

@@ -18,6 +18,7 @@ from companion.geometry import (
     quat_slerp,
     quat_to_matrix,
     wrap_half_pi,
+    wrap_pi,
     yaw_from_quat,
 )
 
@@ -85,3 +86,11 @@ def test_default_camera_mount_looks_down_with_image_top_toward_the_nose():
 def test_wrap_half_pi():
     assert wrap_half_pi(math.pi / 2) == pytest.approx(-math.pi / 2)
     assert wrap_half_pi(math.pi) == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("a", [math.nextafter(-math.pi, -math.inf), -math.pi, math.pi, 3 * math.pi,
+                               math.nextafter(-math.pi / 2, -math.inf), math.nextafter(math.pi, math.inf)])
+def test_wraps_never_return_their_excluded_upper_bound(a: float):
+    """A hair below the lower bound wraps, through rounding, onto the upper bound unless folded back."""
+    assert -math.pi <= wrap_pi(a) < math.pi
+    assert -math.pi / 2 <= wrap_half_pi(a) < math.pi / 2
