@@ -61,9 +61,15 @@ async def test_offboard_is_denied_without_a_setpoint_stream_and_accepted_with_on
         assert await wait_until(lambda: (s := link.autopilot_status()) is not None and s.offboard)
 
 
-@run_async
-async def test_offboard_loss_falls_back_to_auto_loiter_after_one_second_of_sim_time() -> None:
-    ep = VehicleEndpoint(vehicle(), "udpin:127.0.0.1:0", lockstep=True)
+@pytest.mark.parametrize(("loss_mode", "name"), [((int(MainMode.POSCTL), 0), "POSCTL"),  # COM_OBL_RC_ACT 0
+                                              ((int(MainMode.AUTO), int(AutoSubMode.LOITER)), "AUTO_LOITER")])
+def test_offboard_loss_falls_back_to_the_configured_mode_after_one_second_of_sim_time(
+        loss_mode: tuple[int, int], name: str) -> None:
+    asyncio.run(_offboard_loss(loss_mode, name))
+
+
+async def _offboard_loss(loss_mode: tuple[int, int], name: str) -> None:
+    ep = VehicleEndpoint(vehicle(), "udpin:127.0.0.1:0", lockstep=True, offboard_loss_mode=loss_mode)
     async with ep, MavLink.from_url(f"udpout:127.0.0.1:{ep.local_port()}", clock=ep.now_ns) as link:
         async def tick(n: int, send: bool) -> None:
             for _ in range(n):
@@ -76,11 +82,11 @@ async def test_offboard_loss_falls_back_to_auto_loiter_after_one_second_of_sim_t
         await tick(19, send=False)  # 0.95 s of sim time without a setpoint: still offboard
         assert ep.mode == (MainMode.OFFBOARD, 0)
         await tick(2, send=False)
-        assert ep.mode == (MainMode.AUTO, AutoSubMode.LOITER)
+        assert ep.mode == loss_mode
         assert ep.stats.offboard_losses == 1
         await asyncio.sleep(0.01)
         await ep.advance(1.0)  # the next heartbeat tells the companion
-        assert await wait_until(lambda: link.autopilot_status(ep.now_ns()).mode_name == "AUTO_LOITER")  # type: ignore[union-attr]
+        assert await wait_until(lambda: link.autopilot_status(ep.now_ns()).mode_name == name)  # type: ignore[union-attr]
 
 
 @run_async

@@ -10,10 +10,16 @@ synthetic camera; ``estimate()`` is what the autopilot publishes (truth + seeded
 and in air, with the PX4 modes POSCTL, AUTO_LOITER and OFFBOARD:
 
 - OFFBOARD (DO_SET_MODE main 6) is accepted only while setpoints stream faster than 2 Hz (at least 3 in the
-  last second and the newest within 0.5 s), else COMMAND_ACK DENIED;
-- in OFFBOARD, 1.0 s without a setpoint falls back to AUTO_LOITER, holding where the vehicle is;
+  last second and the newest within 0.5 s; stricter than PX4, which asks for one newer than COM_OF_LOSS_T),
+  else COMMAND_ACK TEMPORARILY_REJECTED (as PX4's commander answers a mode it cannot enter);
+- in OFFBOARD, 1.0 s (COM_OF_LOSS_T) without a setpoint falls back to ``offboard_loss_mode``, holding where
+  the vehicle is: POSCTL by default (PX4's default COM_OBL_RC_ACT 0, Position mode), AUTO_LOITER for
+  COM_OBL_RC_ACT 5 (Hold);
 - ``pilot_set_mode()`` simulates the pilot switching modes on the RC;
-- publishes LOCAL_POSITION_NED + ATTITUDE_QUATERNION at 50 Hz, HEARTBEAT and EXTENDED_SYS_STATE at 1 Hz;
+- publishes LOCAL_POSITION_NED + ATTITUDE_QUATERNION at 50 Hz, HEARTBEAT and EXTENDED_SYS_STATE at 1 Hz on
+  a fixed schedule (as PX4: a mode change shows in the next scheduled heartbeat, up to 1 s later), with the
+  base_mode flags PX4 derives from the mode (POSCTL: manual input + stabilize; AUTO: auto + guided +
+  stabilize; OFFBOARD: stabilize);
 - with several URLs it forwards frames between them (as PX4 / mavlink-router do), so a ground station on one
   URL reaches the companion on another.
 
@@ -255,8 +261,10 @@ class VehicleEndpoint:
     def __init__(self, vehicle: KinematicVehicle, urls: str | Sequence[str], *, system_id: int = 1,
                  component_id: int = 1, lockstep: bool = False, publish_hz: float = 50.0,
                  heartbeat_hz: float = 1.0, offboard_loss_s: float = 1.0, offboard_min_rate_hz: float = 2.0,
-                 initial_mode: tuple[int, int] = (int(MainMode.POSCTL), 0)) -> None:
+                 initial_mode: tuple[int, int] = (int(MainMode.POSCTL), 0),
+                 offboard_loss_mode: tuple[int, int] = (int(MainMode.POSCTL), 0)) -> None:
         self.vehicle = vehicle
+        self._loss_mode = (int(offboard_loss_mode[0]), int(offboard_loss_mode[1]))
         self._urls = [urls] if isinstance(urls, str) else list(urls)
         if not self._urls:
             raise ValueError("VehicleEndpoint needs at least one URL")
@@ -352,7 +360,6 @@ class VehicleEndpoint:
         else:
             self.vehicle.hold_here()
         log.info("vehicle-sim: mode %s (%s)", mode_name(*new), reason)
-        self._send_heartbeat()
 
     def stream_ok(self, now_ns: int | None = None) -> bool:
         """Setpoints stream faster than ``offboard_min_rate_hz``: > rate setpoints in the last second and the
@@ -403,8 +410,8 @@ class VehicleEndpoint:
         last = self._setpoint_times[-1] if self._setpoint_times else -(1 << 62)
         if self._t_ns - last > self._loss_ns:
             self.stats.offboard_losses += 1
-            self._set_mode(int(MainMode.AUTO), int(AutoSubMode.LOITER), "offboard lost")
-            self._statustext(MavSeverity.WARNING, "Failsafe: offboard lost, holding (AUTO_LOITER)")
+            self._set_mode(*self._loss_mode, "offboard lost")
+            self._statustext(MavSeverity.WARNING, f"Failsafe: offboard lost, {mode_name(*self._loss_mode)}")
 
     # ---------------------------------------------------------------------------------------- publishing
 
@@ -435,11 +442,11 @@ class VehicleEndpoint:
                 self._next_hb_ns = self._t_ns + self._hb_ns
 
     def _base_mode(self) -> int:
-        base = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV_MODE_FLAG_SAFETY_ARMED | 16 | 8  # stabilize, guided
+        base = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV_MODE_FLAG_SAFETY_ARMED | 16  # stabilize
         if self._mode[0] == MainMode.POSCTL:
             base |= 64  # manual input
-        elif self._mode[0] in (MainMode.AUTO, MainMode.OFFBOARD):
-            base |= 4  # auto
+        elif self._mode[0] == MainMode.AUTO:
+            base |= 4 | 8  # auto, guided (OFFBOARD sets neither in PX4)
         return base
 
     def _heartbeat_frame(self, codec: Codec) -> bytes:
@@ -540,13 +547,13 @@ class VehicleEndpoint:
         if main_mode == MainMode.OFFBOARD:
             if self._mode[0] != MainMode.OFFBOARD and not self.stream_ok():
                 self._statustext(MavSeverity.WARNING, "Offboard denied: no setpoint stream")
-                return MavResult.DENIED
+                return MavResult.TEMPORARILY_REJECTED
             self._set_mode(main_mode, 0, "command")
             return MavResult.ACCEPTED
         if (main_mode, sub_mode) in ((MainMode.POSCTL, 0), (MainMode.AUTO, AutoSubMode.LOITER)):
             self._set_mode(main_mode, sub_mode, "command")
             return MavResult.ACCEPTED
-        return MavResult.DENIED
+        return MavResult.TEMPORARILY_REJECTED
 
 
 def vehicle_for_run(run: Run, limits: VehicleLimits | None = None) -> KinematicVehicle:
