@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 import os
 import random
 import socket
@@ -448,6 +449,29 @@ async def test_a_state_gets_the_attitude_sampled_with_its_position() -> None:
         s = link.vehicle_state_latest()
         assert s is not None
         assert s.yaw_rad == pytest.approx(v.truth().yaw_rad, abs=1e-6)
+
+
+@run_async
+async def test_with_px4s_separate_streams_a_state_gets_the_latest_attitude() -> None:
+    """PX4's onboard link: positions at 30 Hz, attitude at 50 Hz, each with its own time_boot_ms (rarely
+    equal): every position is recorded, with the newest attitude received before it (at most 20 ms old)."""
+    v = vehicle()
+    ep = VehicleEndpoint(v, "udpin:127.0.0.1:0", lockstep=True, publish_hz=30.0, attitude_hz=50.0)
+    async with ep, MavLink.from_url(f"udpout:127.0.0.1:{ep.local_port()}", clock=ep.now_ns) as link:
+        await asyncio.sleep(0.05)
+        v.set_target(Target((0.0, 0.0, -10.0), 1.0))  # yaw, so the attitude changes every sample
+        yaws = []
+        for _ in range(150):  # 1.5 s
+            await ep.advance(0.01)
+            await asyncio.sleep(0.001)
+            yaws.append(v.truth().yaw_rad)
+        assert link.stats.positions_without_attitude <= 1  # (only before the very first attitude)
+        assert 40 <= len(link._history) <= 50  # ~30 Hz for 1.5 s, none dropped
+        s = link.vehicle_state_latest()
+        assert s is not None
+        yaw_rate = max(abs(b - a) for a, b in itertools.pairwise(yaws)) / 0.01
+        assert abs(s.yaw_rad - v.truth().yaw_rad) <= yaw_rate * 0.035  # an attitude <= 20 ms (+ a step) old
+        assert s.yaw_rad != pytest.approx(0.0, abs=1e-3)  # it did yaw
 
 
 @run_async

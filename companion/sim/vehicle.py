@@ -262,7 +262,11 @@ class VehicleEndpoint:
                  component_id: int = 1, lockstep: bool = False, publish_hz: float = 50.0,
                  heartbeat_hz: float = 1.0, offboard_loss_s: float = 1.0, offboard_min_rate_hz: float = 2.0,
                  initial_mode: tuple[int, int] = (int(MainMode.POSCTL), 0),
-                 offboard_loss_mode: tuple[int, int] = (int(MainMode.POSCTL), 0)) -> None:
+                 offboard_loss_mode: tuple[int, int] = (int(MainMode.POSCTL), 0),
+                 attitude_hz: float | None = None) -> None:
+        """``attitude_hz``: None publishes ATTITUDE_QUATERNION with each LOCAL_POSITION_NED (the same
+        time_boot_ms); a rate gives it its own schedule and timestamps, as PX4's onboard streams do (e.g.
+        positions at 30 Hz, attitude at 50 Hz), so the link pairs a position with the latest attitude."""
         self.vehicle = vehicle
         self._loss_mode = (int(offboard_loss_mode[0]), int(offboard_loss_mode[1]))
         self._urls = [urls] if isinstance(urls, str) else list(urls)
@@ -272,6 +276,7 @@ class VehicleEndpoint:
         self.component_id = component_id
         self.lockstep = lockstep
         self._pub_ns = int(1e9 / publish_hz)
+        self._att_ns = None if attitude_hz is None else int(1e9 / attitude_hz)
         self._hb_ns = int(1e9 / heartbeat_hz)
         self._loss_ns = int(offboard_loss_s * 1e9)
         self._min_rate_hz = offboard_min_rate_hz
@@ -279,6 +284,7 @@ class VehicleEndpoint:
         self._t_ns = 0 if lockstep else time.monotonic_ns()
         self._t0_ns = self._t_ns
         self._next_pub_ns = self._t_ns
+        self._next_att_ns = self._t_ns
         self._next_hb_ns = self._t_ns
         self._mode = initial_mode
         self._setpoint_times: deque[int] = deque(maxlen=64)
@@ -306,7 +312,7 @@ class VehicleEndpoint:
             raise
         if not self.lockstep:
             self._t_ns = time.monotonic_ns()
-            self._next_pub_ns = self._next_hb_ns = self._t_ns
+            self._next_pub_ns = self._next_att_ns = self._next_hb_ns = self._t_ns
             self._run_task = asyncio.create_task(self._run_realtime(), name="vehicle-sim")
         self._publish_due()
 
@@ -380,7 +386,8 @@ class VehicleEndpoint:
     def _advance(self, dt_ns: int) -> None:
         end = self._t_ns + dt_ns
         while self._t_ns < end:
-            nxt = min(end, self._next_pub_ns, self._next_hb_ns, self._t_ns + int(MAX_SUBSTEP_S * 1e9))
+            nxt = min(end, self._next_pub_ns, self._next_hb_ns, self._t_ns + int(MAX_SUBSTEP_S * 1e9),
+                      *(() if self._att_ns is None else (self._next_att_ns,)))
             if nxt <= self._t_ns:
                 nxt = min(end, self._t_ns + int(MAX_SUBSTEP_S * 1e9))
             self.vehicle.step((nxt - self._t_ns) * 1e-9)
@@ -430,10 +437,19 @@ class VehicleEndpoint:
             rates = (0.0, 0.0, self.vehicle.truth().yaw_rate_rad_s)
             tb = self._time_boot_ms()
             self._broadcast(lambda c: c.local_position_ned(tb, p, v))
-            self._broadcast(lambda c: c.attitude_quaternion(tb, q, rates))
+            if self._att_ns is None:
+                self._broadcast(lambda c: c.attitude_quaternion(tb, q, rates))
             self._next_pub_ns += self._pub_ns
             if self._next_pub_ns <= self._t_ns:
                 self._next_pub_ns = self._t_ns + self._pub_ns
+        if self._att_ns is not None and self._t_ns >= self._next_att_ns:
+            truth = self.vehicle.truth()  # (the attitude carries no noise: estimate() would draw some)
+            q_att, rates_att = truth.q_ned_frd, (0.0, 0.0, truth.yaw_rate_rad_s)
+            tb_att = self._time_boot_ms()
+            self._broadcast(lambda c: c.attitude_quaternion(tb_att, q_att, rates_att))
+            self._next_att_ns += self._att_ns
+            if self._next_att_ns <= self._t_ns:
+                self._next_att_ns = self._t_ns + self._att_ns
         if self._t_ns >= self._next_hb_ns:
             self._send_heartbeat()
             self._broadcast(lambda c: c.extended_sys_state(MAV_VTOL_STATE_MC, int(LandedState.IN_AIR)))
