@@ -87,6 +87,28 @@ def test_png_compressed_colour_round_trips_exactly_on_the_compressed_topic(tmp_p
         assert np.array_equal(a.color_bgr, b.color_bgr)
 
 
+@pytest.mark.parametrize(("fmt", "payload_rgb"), [
+    ("rgb8; png compressed bgr8", False),  # image_transport's publisher on an rgb8 camera (RealSense ROS 2)
+    ("bgr8; png compressed bgr8", False),
+    ("png", False),  # older publishers: no encoding named, BGR
+    ("rgb8; png compressed rgb8", True),  # compressed from RGB-ordered pixels
+])
+def test_compressed_colour_is_read_in_the_order_image_transport_gives_it(fmt: str, payload_rgb: bool) -> None:
+    import types
+
+    import cv2
+
+    from companion.camera.ros_msgs import color_from_compressed
+
+    red_bgr = np.zeros((4, 6, 3), np.uint8)
+    red_bgr[..., 2] = 255
+    ok, png = cv2.imencode(".png", red_bgr[..., ::-1] if payload_rgb else red_bgr)
+    assert ok
+    msg = types.SimpleNamespace(format=fmt, data=png.tobytes())
+    got = color_from_compressed(msg, "t")
+    assert got[0, 0].tolist() == [0, 0, 255], fmt  # red, in BGR order
+
+
 def test_jpeg_compressed_colour_round_trips_approximately(tmp_path: Path) -> None:
     K = CameraIntrinsics(64, 48, 50.0, 50.0, 31.5, 23.5)
     color = np.zeros((48, 64, 3), np.uint8)

@@ -293,8 +293,20 @@ def color_from_compressed(msg: Any, where: str) -> U8:
     if img is None:
         raise RecordingError(f"{where}: compressed image ({len(buf)} bytes, {raw_fmt!r}) "
                              "cannot be decoded")
-    # Payloads are BGR in the usual "bgr8; ..." formats; an "rgb8; ..." prefix means the pixels were RGB.
-    if fmt.startswith("rgb8"):
+    if _compressed_from_rgb(fmt):
         img = img[..., ::-1]
     return np.ascontiguousarray(img, dtype=np.uint8)
+
+
+def _compressed_from_rgb(fmt: str) -> bool:
+    """Whether a colour payload was compressed from RGB-ordered pixels, so that decoding gives RGB, by
+    image_transport's rule (compressed_subscriber.cpp): "<encoding>; <codec> compressed <order>" decodes to
+    BGR when the text after ';' names "compressed bgr" (what its publisher writes for colour: it converts
+    rgb8 to bgr8 before encoding, "rgb8; jpeg compressed bgr8"), else a colour encoding means RGB order;
+    without ';' (older publishers) the payload is BGR."""
+    head, sep, tail = fmt.partition(";")
+    if not sep:
+        return False
+    colour = head.strip() in ("rgb8", "rgba8", "rgb16", "rgba16", "bgr8", "bgra8", "bgr16", "bgra16")
+    return colour and "compressed bgr" not in tail
 
