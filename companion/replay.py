@@ -918,6 +918,10 @@ def summary(r: ReplayResult) -> dict[str, Any]:
     return plain
 
 
+# the files ``write_report`` may write in its directory (the plots it has data for, then summary.json)
+REPORT_FILES = ("detection_rate.png", "distance.png", "estimate.png", "setpoints.png", "summary.json")
+
+
 def write_report(r: ReplayResult, out_dir: str | os.PathLike[str],
                  summary_json: dict[str, Any] | None = None) -> list[Path]:
     """PNG plots (detection rate, distance, estimate N/E/D/yaw over time; setpoints when guidance ran) and

@@ -213,6 +213,22 @@ def test_a_configuration_nested_too_deeply_in_the_metadata_is_one_line(
     assert str(p) in line and "metadata companion.config" in line and "nested too deeply" in line, line
 
 
+@pytest.mark.parametrize("clash", ["json=out", "json=report-summary", "out=report-plot"])
+def test_one_file_named_for_two_outputs_is_refused_before_anything_is_written(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], clash: str) -> None:
+    p = bag(tmp_path / "in.mcap", n=3)
+    rep = tmp_path / "rep"
+    rep.mkdir()  # (a report directory that does not exist yet is created; a file in it is then refused as such)
+    same = {"json=out": tmp_path / "x.mcap", "json=report-summary": rep / "summary.json",
+            "out=report-plot": rep / "estimate.png"}[clash]
+    args = {"json=out": ["--out", str(same), "--json", str(same)],
+            "json=report-summary": ["--report", str(rep), "--json", str(same)],
+            "out=report-plot": ["--report", str(rep), "--out", str(same)]}[clash]
+    line = replay_error(capsys, str(p), *args)
+    assert str(same) in line and "named for two outputs" in line, line
+    assert not same.exists() and not (tmp_path / "x.mcap.partial").exists()
+
+
 # ------------------------------------------------------------------------------------- 2, 3: full disk
 
 @pytest.mark.parametrize("limit", [64, 20_000])  # the first file fails; a later, larger plot fails

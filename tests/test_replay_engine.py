@@ -93,8 +93,9 @@ def test_replaying_a_daemon_recording_on_its_detections_reproduces_estimates_and
     est = s["final_estimate"]
     assert np.allclose(est["p_ned_m"], SLEEVE_NED, atol=0.1)
     assert s["guidance"]["ticks"] == rep["setpoints"]["n"]
-    assert {p.name for p in report.iterdir()} >= {"summary.json", "detection_rate.png", "distance.png",
-                                                  "estimate.png", "setpoints.png"}
+    from companion.replay import REPORT_FILES  # what the CLI checks against the other outputs' names
+
+    assert {p.name for p in report.iterdir()} == set(REPORT_FILES)
     assert json.loads((report / "summary.json").read_text())["reproduced"] == rep
     assert (report / "estimate.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert out.exists() and not (tmp_path / "ann.mcap.partial").exists()

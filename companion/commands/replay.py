@@ -32,6 +32,7 @@ from companion.outputs import check_output_dir, check_output_file, write_text_at
 from companion.pipeline import BoxDetector
 from companion.replay import (  # FrameStats, Gap, frame_stats: kept importable from here
     GAP_FACTOR,
+    REPORT_FILES,
     Agreement,
     FrameStats,  # noqa: F401
     Gap,  # noqa: F401
@@ -189,12 +190,20 @@ def run(args: argparse.Namespace) -> int:
     if args.frames is not None and args.frames < 1:
         raise CompanionError(f"--frames: expected a positive count, got {args.frames}")
     # every output checked before any work: nothing is written when one of them cannot be
+    outs: list[tuple[str, Path]] = []
     if args.out:
-        check_output_file(args.out, force=args.force, inputs=(path,), atomic=True)
+        outs.append(("--out", check_output_file(args.out, force=args.force, inputs=(path,), atomic=True)))
     if args.json:
-        check_output_file(args.json, inputs=(path,), atomic=True)
+        outs.append(("--json", check_output_file(args.json, inputs=(path,), atomic=True)))
     if args.report:
         check_output_dir(args.report)
+        outs.extend(("--report", Path(args.report) / name) for name in REPORT_FILES)
+    seen: dict[Path, str] = {}
+    for flag, o in outs:  # one file named for two outputs: the later one would overwrite the earlier
+        key = o.resolve()
+        if key in seen and seen[key] != flag:
+            raise CompanionError(f"{o}: named for two outputs ({seen[key]}, {flag}); give each its own file")
+        seen[key] = flag
     if args.report:
         try:
             import matplotlib  # noqa: F401
