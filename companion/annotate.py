@@ -285,7 +285,7 @@ class AnnotatedWriter:
     """The annotated MCAP being written. ``close()`` finishes it (atomic rename); ``abort()`` deletes it."""
 
     def __init__(self, path: str | os.PathLike[str], color_topic: str, info_topic: str) -> None:
-        self._w = McapWriter(path)
+        self._w = McapWriter(path, keep_partial=False)  # replay discards a failed annotation (abort)
         self.color_topic = color_topic
         self.info_topic = info_topic
         self._w.add_metadata("companion", {"kind": "replay"})

@@ -276,6 +276,30 @@ def test_record_on_a_full_disk_is_one_error_and_keeps_the_partial_file(
     assert "what was recorded before is in rec.mcap.partial" in line
 
 
+def test_an_annotated_mcap_on_a_full_disk_names_no_partial_file_it_then_deletes(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    if not Path("/dev/full").exists():
+        pytest.skip("no /dev/full")
+    p = bag(tmp_path / "in.mcap", n=3)
+    out = tmp_path / "ann.mcap"
+    (tmp_path / "ann.mcap.partial").symlink_to("/dev/full")  # every write of the annotation fails
+    line = replay_error(capsys, str(p), "--out", str(out))
+    assert str(out) in line and "No space left on device" in line and "(not written)" in line, line
+    assert ".partial" not in line  # replay discards a failed annotation: it would name a file that is gone
+    assert not out.exists() and not (tmp_path / "ann.mcap.partial").exists()
+
+
+def test_record_onto_a_full_device_does_not_claim_it_kept_the_frames(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    if not Path("/dev/full").exists():
+        pytest.skip("no /dev/full")
+    src = bag(tmp_path / "in.mcap", n=3)
+    assert main(["record", "/dev/full", "--force", "--source", "mcap", "--path", str(src)]) == 2
+    line = one_error_line(capsys)
+    assert "No space left on device" in line and "(written in place)" in line, line
+    assert "keeps the" not in line and "recorded before is in" not in line, line
+
+
 def test_a_writer_that_failed_does_not_pretend_to_close(tmp_path: Path) -> None:
     from companion.errors import RecordingError
 

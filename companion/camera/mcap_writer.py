@@ -76,11 +76,14 @@ class McapWriter:
 
     ``path``: the final file name; data goes to ``path + '.partial'`` until ``close()``.
     ``compression``: "zstd" (default), "lz4" or "none".
+    ``keep_partial``: after a failed write the .partial file keeps what came before (a flight recording); False
+    when the caller discards it (``abort()``), so that the error does not name a file that will be gone.
     """
 
     def __init__(self, path: str | os.PathLike[str], *, compression: str = "zstd",
-                 chunk_size: int = 4 * 1024 * 1024, overwrite: bool = True) -> None:
+                 chunk_size: int = 4 * 1024 * 1024, overwrite: bool = True, keep_partial: bool = True) -> None:
         self.path = Path(path)
+        self.keep_partial = keep_partial
         # /dev/null and the like are written in place; a symlink's target is what the rename replaces
         self._in_place = writes_in_place(self.path)
         target = rename_target(self.path)
@@ -118,8 +121,10 @@ class McapWriter:
             self._closed = True
             with contextlib.suppress(OSError):  # closing flushes what is buffered: the same error again
                 self._file.close()
-            self._error = RecordingError(f"{self.path}: {what}: {err.strerror or err} (not written; what "
-                                         f"was recorded before is in {self.partial_path.name})")
+            kept = ("written in place" if self._in_place
+                    else f"not written; what was recorded before is in {self.partial_path.name}"
+                    if self.keep_partial else "not written")
+            self._error = RecordingError(f"{self.path}: {what}: {err.strerror or err} ({kept})")
             raise self._error from err
 
     @property

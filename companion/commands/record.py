@@ -89,6 +89,7 @@ async def _record(src: Any, out: Path, topics: FrameTopics, *, frames: int | Non
     n = 0
     first_t = last_t = 0
     shape = "-"
+    writer: McapWriter | None = None
     try:
         async with src:
             shape = f"{src.intrinsics.width_px}x{src.intrinsics.height_px}"
@@ -116,8 +117,7 @@ async def _record(src: Any, out: Path, topics: FrameTopics, *, frames: int | Non
             raise
     except CompanionError as err:
         # the source failed part way: the writer finished a shorter recording; the one error line says so
-        partial = out.with_name(out.name + ".partial")  # left only when the writer itself failed
-        if n > 0 and out.exists() and not partial.exists():
+        if n > 0 and writer is not None and not writer.failed:
             cls = RecordingError if isinstance(err, RecordingError) else CompanionError
             raise cls(f"{err} ({out} keeps the {n} frames before it)") from err
         raise
