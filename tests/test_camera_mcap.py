@@ -109,6 +109,24 @@ def test_compressed_colour_is_read_in_the_order_image_transport_gives_it(fmt: st
     assert got[0, 0].tolist() == [0, 0, 255], fmt  # red, in BGR order
 
 
+def test_frames_before_a_late_first_camera_info_are_all_kept(tmp_path: Path) -> None:
+    """100 colour/depth pairs, the first CameraInfo after 80 of them: every pair is a frame, with that
+    camera info's intrinsics (a bounded wait for it lost all but the last 64, uncounted)."""
+    frames = make_frames(100)
+    path = tmp_path / "late.mcap"
+    with McapWriter(path) as w:
+        for i, f in enumerate(frames):
+            if i >= 80:
+                put(w, INFO, ros_msgs.CAMERA_INFO, ros_msgs.camera_info_msg(f.intrinsics, f.t_ns, "c"), f.t_ns)
+            put(w, COLOR, ros_msgs.IMAGE, ros_msgs.image_msg(f.color_bgr, "bgr8", f.t_ns, "c"), f.t_ns)
+            put(w, DEPTH, ros_msgs.IMAGE, ros_msgs.image_msg(f.depth_m, "32FC1", f.t_ns, "c"), f.t_ns)
+    src = McapSource(path)
+    got = list(src.frames_sync())
+    assert [g.t_ns for g in got] == [f.t_ns for f in frames]
+    assert all(g.intrinsics == K_SMALL for g in got) and (src.dropped_color, src.dropped_depth) == (0, 0)
+    assert np.array_equal(got[0].color_bgr, frames[0].color_bgr)
+
+
 def test_jpeg_compressed_colour_round_trips_approximately(tmp_path: Path) -> None:
     K = CameraIntrinsics(64, 48, 50.0, 50.0, 31.5, 23.5)
     color = np.zeros((48, 64, 3), np.uint8)

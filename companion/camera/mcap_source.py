@@ -382,25 +382,19 @@ class McapSource(BaseSource):
 
     def frames_sync(self) -> Iterator[RGBDFrame]:
         """The frames, synchronously (no pacing). Raises RecordingTruncatedError after the last good frame."""
+        first_info = self._intrinsics
+        if self.resolved is None or first_info is None:
+            self._intrinsics = first_info = self._open_sync()
         r = self.resolved
-        if r is None:
-            self._intrinsics = self._open_sync()
-            r = self.resolved
-            assert r is not None
+        assert r is not None  # set by _open_sync
         pairer: StampPairer[Any, Any] = StampPairer(self.pair_tolerance_ns)
-        info: CameraIntrinsics | None = None
+        # frames before the first CameraInfo message get its intrinsics (read at open): none waits or is lost
+        info: CameraIntrinsics = first_info
         seq = 0
         self.frames_read = 0
 
-        waiting: deque[tuple[int, Any, int, Any]] = deque(maxlen=64)  # pairs before the first camera info
-
         def emit(pairs: list[tuple[int, Any, int, Any]]) -> Iterator[RGBDFrame]:
             nonlocal seq
-            if info is None:
-                waiting.extend(pairs)
-                return
-            while waiting:
-                pairs.insert(0, waiting.pop())
             for _tc, cmsg, _td, dmsg in pairs:
                 yield self._frame(r, cmsg, dmsg, info, seq)
                 seq += 1
@@ -414,7 +408,6 @@ class McapSource(BaseSource):
                 topic = m.channel.topic
                 if topic == r.info:
                     info = ros_msgs.intrinsics_from_camera_info(self._decode(m), where_info)
-                    yield from emit([])
                 elif topic == r.color or topic == r.depth:
                     msg = self._decode(m)
                     t = ros_msgs.stamp_ns(msg, f"{self.path}: topic {topic}")
