@@ -127,6 +127,33 @@ def test_frames_before_a_late_first_camera_info_are_all_kept(tmp_path: Path) -> 
     assert np.array_equal(got[0].color_bgr, frames[0].color_bgr)
 
 
+def test_a_camera_topic_with_two_message_types_is_one_line_naming_both(tmp_path: Path) -> None:
+    from mcap.writer import Writer
+
+    path = tmp_path / "dup.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start("ros2", "test")
+        sid = {n: w.register_schema(n, "ros2msg", ros_msgs.MSGDEFS[n].encode())
+               for n in (ros_msgs.IMAGE, ros_msgs.COMPRESSED_IMAGE, ros_msgs.CAMERA_INFO)}
+        ch = {"info": w.register_channel(INFO, "cdr", sid[ros_msgs.CAMERA_INFO]),
+              "raw": w.register_channel(COLOR, "cdr", sid[ros_msgs.IMAGE]),
+              "cmp": w.register_channel(COLOR, "cdr", sid[ros_msgs.COMPRESSED_IMAGE]),  # the same topic again
+              "depth": w.register_channel(DEPTH, "cdr", sid[ros_msgs.IMAGE])}
+        for fr in make_frames(2):
+            t = fr.t_ns
+            for key, schema, msg in (("info", ros_msgs.CAMERA_INFO, ros_msgs.camera_info_msg(fr.intrinsics, t, "c")),
+                                     ("raw", ros_msgs.IMAGE, ros_msgs.image_msg(fr.color_bgr, "bgr8", t, "c")),
+                                     ("depth", ros_msgs.IMAGE, ros_msgs.image_msg(fr.depth_m, "32FC1", t, "c"))):
+                w.add_message(ch[key], t, ros_msgs.encode_ros2(schema, ros_msgs.MSGDEFS[schema], msg), t)
+        w.finish()
+    with pytest.raises(RecordingError) as err:
+        read_all(McapSource(path))
+    text = str(err.value)
+    assert str(path) in text and COLOR in text and "several message types" in text, text
+    assert ros_msgs.IMAGE in text and ros_msgs.COMPRESSED_IMAGE in text
+
+
 def test_jpeg_compressed_colour_round_trips_approximately(tmp_path: Path) -> None:
     K = CameraIntrinsics(64, 48, 50.0, 50.0, 31.5, 23.5)
     color = np.zeros((48, 64, 3), np.uint8)

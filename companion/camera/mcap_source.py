@@ -147,28 +147,35 @@ def list_topics(path: str | os.PathLike[str]) -> dict[str, str]:
     return _scan_topics(check_mcap_file(path))[0]
 
 
+def _joined(types: dict[str, set[str]]) -> dict[str, str]:
+    """``{topic: schema name}``; a topic on channels of several types gets them all, ", "-joined."""
+    return {t: ", ".join(sorted(names)) for t, names in types.items()}
+
+
 def _scan_topics(p: Path) -> tuple[dict[str, str], RecordingTruncatedError | None]:
     from mcap.reader import SeekingReader
 
+    types: dict[str, set[str]] = {}
     try:
         with open(p, "rb") as f:
             summary = SeekingReader(f).get_summary()
         if summary is not None and summary.channels:
-            return {c.topic: (summary.schemas[c.schema_id].name if c.schema_id in summary.schemas else "")
-                    for c in summary.channels.values()}, None
+            for c in summary.channels.values():
+                name = summary.schemas[c.schema_id].name if c.schema_id in summary.schemas else ""
+                types.setdefault(c.topic, set()).add(name)
+            return _joined(types), None
     except Exception:  # no usable summary (e.g. truncated): read the channels instead
-        pass
-    topics: dict[str, str] = {}
+        types.clear()
 
     def on_channel(ch: Channel, schema: Schema | None) -> None:
-        topics[ch.topic] = schema.name if schema is not None else ""
+        types.setdefault(ch.topic, set()).add(schema.name if schema is not None else "")
 
     try:
         for _ in _iter_messages(p, on_channel):
             pass
     except RecordingTruncatedError as err:
-        return topics, err
-    return topics, None
+        return _joined(types), err
+    return _joined(types), None
 
 
 # -------------------------------------------------------------------------------------------- pairing
@@ -263,6 +270,10 @@ def _resolve_topics(path: Path, topics: FrameTopics, present: dict[str, str]) ->
     if missing:
         raise RecordingError(f"{path}: missing topic{'s' if len(missing) > 1 else ''} {', '.join(missing)} "
                              f"(topics in the file: {listing})")
+    for t in (color, topics.depth, topics.info):
+        if ", " in present[t]:
+            raise RecordingError(f"{path}: topic {t} has several message types ({present[t]}); a camera topic "
+                                 "must carry one")
     cs = present[color]
     if cs not in (ros_msgs.IMAGE, ros_msgs.COMPRESSED_IMAGE):
         raise RecordingError(f"{path}: topic {color} has type {cs!r}, expected {ros_msgs.IMAGE} "
