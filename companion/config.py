@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -352,6 +353,36 @@ def _cross_check(cfg: Config, where: str) -> None:
         raise ConfigError(f"{where}: guidance.hand_back_timeout_s: expected more than "
                           f"mavlink.heartbeat_timeout_s ({cfg.mavlink.heartbeat_timeout_s:g}), "
                           f"got {g.hand_back_timeout_s:g}")
+    m = cfg.mavlink
+    for name, value in (("mavlink.heartbeat_timeout_s", m.heartbeat_timeout_s),
+                        ("guidance.link_timeout_s", g.link_timeout_s)):
+        if value <= PX4_HEARTBEAT_PERIOD_S:  # shorter: the link "times out" between two of PX4's heartbeats
+            raise ConfigError(f"{where}: {name}: expected more than PX4's heartbeat period "
+                              f"({PX4_HEARTBEAT_PERIOD_S:g} s), got {value:g}")
+    period_s = 1.0 / cfg.camera.fps
+    for name, value in (("camera.frame_timeout_s", cfg.camera.frame_timeout_s),
+                        ("guidance.frame_stale_s", g.frame_stale_s)):
+        if value <= period_s:  # shorter than one frame period: every frame would be late
+            raise ConfigError(f"{where}: {name}: expected more than one frame period at camera.fps "
+                              f"{cfg.camera.fps} ({period_s:.3g} s), got {value:g}")
+    if (m.system_id, m.component_id) == (m.autopilot_system_id, m.autopilot_component_id):
+        raise ConfigError(f"{where}: mavlink.component_id: {m.system_id}/{m.component_id} is the autopilot's "
+                          "own address (autopilot_system_id / autopilot_component_id); the companion needs its own")
+    from companion.errors import LinkError
+    from companion.mavlink.urls import check_baud, parse_url
+
+    for name, url in (("mavlink.url", m.url), ("mavlink.gcs_url", m.gcs_url)):
+        if url is None:
+            continue
+        try:
+            link_url = parse_url(url)
+        except LinkError as err:
+            raise ConfigError(f"{where}: {name}: {err}") from err
+        if link_url.kind == "serial" and link_url.baud is None:  # (a baud in the URL was checked with it)
+            try:
+                check_baud(m.baud, f"mavlink.baud for {url}")
+            except LinkError as err:
+                raise ConfigError(f"{where}: mavlink.baud: {err}") from err
     for key in ("expected_length_m", "expected_diameter_m"):
         lo, hi = getattr(cfg.localization, key)
         if not 0 < lo < hi:
@@ -366,8 +397,60 @@ def _cross_check(cfg: Config, where: str) -> None:
                           f"got {list(ids)}")
 
 
+PX4_HEARTBEAT_PERIOD_S = 1.0  # PX4 sends HEARTBEAT at 1 Hz on every MAVLink instance
+
+_PLAIN_INT = re.compile(r"[-+]?(?:0|[1-9][0-9]*)\Z")
+_MAX_INT_DIGITS = 1000  # far beyond any value here; Python refuses to parse more than 4300
+_PLAIN_BOOL = re.compile(r"(?:true|false|True|False|TRUE|FALSE)\Z")
+YAML_MAX_DEPTH = 20  # nesting of mappings and lists (ours need 4; 3000 `[` overflowed Python's stack)
+YAML_MAX_BYTES = 1 << 20  # a configuration or scenario file larger than this is refused unread
+
+
 class UniqueKeyLoader(yaml.SafeLoader):
-    """``yaml.SafeLoader`` that refuses a key given twice in one mapping (PyYAML keeps the last silently)."""
+    """``yaml.SafeLoader`` that refuses what it would otherwise take silently: a key given twice in one mapping
+    (PyYAML keeps the last), YAML 1.1's other spellings of numbers and booleans (``010`` is 8, ``0x10``, ``4_80``,
+    ``1:00`` is 60, ``on``/``yes`` are true: write plain decimal and true/false, or quote a string), anchors
+    and aliases, and nesting deeper than ``YAML_MAX_DEPTH`` (each a ``yaml.YAMLError`` with its line)."""
+
+    _depth = 0
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        event = self.peek_event()
+        if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None) is not None:
+            raise yaml.composer.ComposerError(None, None, "anchors and aliases (&name, *name) are not allowed",
+                                              event.start_mark)
+        self._depth += 1
+        try:
+            if self._depth > YAML_MAX_DEPTH:
+                raise yaml.composer.ComposerError(None, None, f"nested deeper than {YAML_MAX_DEPTH} levels",
+                                                  event.start_mark)
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def construct_strict_int(self, node: yaml.ScalarNode) -> int:
+        value = str(self.construct_scalar(node))
+        if not _PLAIN_INT.match(value):
+            raise yaml.constructor.ConstructorError(None, None, f"{value!r}: write an integer in plain decimal, "
+                                                    "or quote a string", node.start_mark)
+        if len(value.lstrip("+-")) > _MAX_INT_DIGITS:
+            raise yaml.constructor.ConstructorError(None, None, f"number out of range ({len(value.lstrip('+-'))} "
+                                                    "digits)", node.start_mark)
+        return int(value)
+
+    def construct_strict_bool(self, node: yaml.ScalarNode) -> bool:
+        value = str(self.construct_scalar(node))
+        if not _PLAIN_BOOL.match(value):
+            raise yaml.constructor.ConstructorError(None, None, f"{value!r}: write true or false, or quote a "
+                                                    "string", node.start_mark)
+        return value.lower() == "true"
+
+    def construct_strict_float(self, node: yaml.ScalarNode) -> float:
+        value = str(self.construct_scalar(node))
+        if ":" in value or "_" in value:
+            raise yaml.constructor.ConstructorError(None, None, f"{value!r}: write a number in plain decimal, "
+                                                    "or quote a string", node.start_mark)
+        return float(super().construct_yaml_float(node))
 
     def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
         seen: set[Any] = set()
@@ -387,9 +470,35 @@ class UniqueKeyLoader(yaml.SafeLoader):
         return super().construct_mapping(node, deep=deep)
 
 
+UniqueKeyLoader.add_constructor("tag:yaml.org,2002:int", UniqueKeyLoader.construct_strict_int)
+UniqueKeyLoader.add_constructor("tag:yaml.org,2002:bool", UniqueKeyLoader.construct_strict_bool)
+UniqueKeyLoader.add_constructor("tag:yaml.org,2002:float", UniqueKeyLoader.construct_strict_float)
+# YAML 1.2 (and every reader's) 1e3; YAML 1.1 wants a dot in the mantissa and would leave it a string
+UniqueKeyLoader.add_implicit_resolver("tag:yaml.org,2002:float", re.compile(r"^[-+]?[0-9]+[eE][-+]?[0-9]+$"),
+                                      list("-+0123456789"))
+
+
 def load_yaml(text: str) -> Any:
-    """``yaml.safe_load`` refusing duplicate keys (``yaml.YAMLError``)."""
+    """``yaml.safe_load`` with ``UniqueKeyLoader``'s refusals (``yaml.YAMLError``)."""
     return yaml.load(text, Loader=UniqueKeyLoader)  # a SafeLoader subclass: no arbitrary objects
+
+
+def read_yaml_text(p: Path, error: type[Exception]) -> str:
+    """A configuration-sized text file: at most ``YAML_MAX_BYTES`` (``/dev/zero`` would fill memory), UTF-8;
+    otherwise one ``error`` naming the file."""
+    try:
+        with open(p, "rb") as f:
+            raw = f.read(YAML_MAX_BYTES + 1)
+    except FileNotFoundError as err:
+        raise error(f"{p}: no such file") from err
+    except OSError as err:
+        raise error(f"{p}: cannot read: {err.strerror or err}") from err
+    if len(raw) > YAML_MAX_BYTES:
+        raise error(f"{p}: larger than {YAML_MAX_BYTES // (1 << 20)} MiB: not a configuration file")
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise error(f"{p}: cannot read: not UTF-8 text ({err.reason} at byte {err.start})") from err
 
 
 def load_config(path: str | Path | None) -> Config:
@@ -397,12 +506,7 @@ def load_config(path: str | Path | None) -> Config:
     if path is None:
         return Config()
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError as err:
-        raise ConfigError(f"{p}: no such file") from err
-    except (OSError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{p}: cannot read: {err}") from err
+    text = read_yaml_text(p, ConfigError)
     try:
         data = load_yaml(text)
     except yaml.YAMLError as err:

@@ -61,6 +61,61 @@ def test_bad_values_are_rejected_with_the_file_and_key_path(tmp_path: Path, doc,
     assert needle in msg and str(p) in msg and "\n" not in msg
 
 
+@pytest.mark.parametrize(("text", "needle"), [
+    ("camera: {fps: 010}\n", "'010': write an integer in plain decimal"),  # YAML 1.1: octal 8
+    ("camera: {width_px: 0x100}\n", "'0x100': write an integer"),
+    ("camera: {height_px: 4_80}\n", "'4_80': write an integer"),
+    ("guidance: {hold_time_s: 1:00}\n", "'1:00': write an integer"),  # YAML 1.1: sexagesimal 60
+    ("guidance: {hold_time_s: 1_0.5}\n", "'1_0.5': write a number in plain decimal"),
+    ("detector: {spin_wait: on}\n", "'on': write true or false"),
+    ("record: {compress_color: yes}\n", "'yes': write true or false"),
+    ("camera: {serial: 012345}\n", "'012345': write an integer"),  # not the 5349 it would become
+    ("guidance: {hold_time_s: &a 1.0, abort_hold_s: *a}\n", "anchors and aliases"),
+    ("log_level: " + "[" * 3000 + "\n", "nested deeper than 20 levels"),  # (a RecursionError traceback)
+    ("camera: {fps: " + "1" * 5001 + "}\n", "number out of range (5001 digits)"),  # (a ValueError traceback)
+])
+def test_yaml_1_1_spellings_anchors_and_deep_nesting_are_one_line_naming_the_line(tmp_path: Path, text, needle):
+    p = tmp_path / "odd.yaml"
+    p.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        load_config(p)
+    msg = str(info.value)
+    assert needle in msg and str(p) in msg and "at line 1" in msg and "\n" not in msg, msg
+
+
+def test_plain_yaml_numbers_still_load(tmp_path: Path):
+    p = tmp_path / "ok.yaml"
+    p.write_text("guidance: {hold_time_s: 1e1, abort_hold_s: 2.5, rate_hz: 50}\ndetector: {spin_wait: True}\n"
+                 "camera: {serial: '012345'}\n")
+    cfg = load_config(p)
+    assert (cfg.guidance.hold_time_s, cfg.guidance.abort_hold_s, cfg.guidance.rate_hz) == (10.0, 2.5, 50)
+    assert cfg.detector.spin_wait is True and cfg.camera.serial == "012345"
+
+
+@pytest.mark.parametrize(("doc", "needle"), [
+    ({"mavlink": {"heartbeat_timeout_s": 0.5}}, "mavlink.heartbeat_timeout_s: expected more than PX4's heartbeat"),
+    ({"guidance": {"link_timeout_s": 1.0}}, "guidance.link_timeout_s: expected more than PX4's heartbeat"),
+    ({"camera": {"fps": 5, "frame_timeout_s": 0.2}}, "camera.frame_timeout_s: expected more than one frame period"),
+    ({"camera": {"fps": 10}, "guidance": {"frame_stale_s": 0.1}}, "guidance.frame_stale_s: expected more than one"),
+    ({"mavlink": {"component_id": 1}}, "mavlink.component_id: 1/1 is the autopilot's own address"),
+    ({"mavlink": {"url": "bogus://x"}}, "mavlink.url: mavlink url 'bogus://x': unknown scheme"),
+    ({"mavlink": {"gcs_url": "udpin:0.0.0.0:port"}}, "mavlink.gcs_url: mavlink url"),
+    ({"mavlink": {"url": "serial:/dev/ttyS0", "baud": 1300}}, "mavlink.baud: "),
+])
+def test_values_the_daemon_could_not_fly_with_are_refused_by_the_check(tmp_path: Path, doc, needle):
+    p = tmp_path / "bad.yaml"
+    p.write_text(yaml.safe_dump(doc))
+    with pytest.raises(ConfigError) as info:
+        load_config(p)
+    msg = str(info.value)
+    assert needle in msg and str(p) in msg and "\n" not in msg, msg
+
+
+def test_a_file_too_large_for_a_configuration_is_refused_unread(tmp_path: Path):
+    with pytest.raises(ConfigError, match=r"/dev/zero: larger than 1 MiB"):
+        load_config("/dev/zero")
+
+
 def test_invalid_yaml_names_the_line(tmp_path: Path):
     p = tmp_path / "bad.yaml"
     p.write_text("camera:\n  fps: [30\n")

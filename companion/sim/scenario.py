@@ -13,7 +13,7 @@ from typing import Any
 
 import yaml
 
-from companion.config import load_yaml
+from companion.config import load_yaml, read_yaml_text
 from companion.domain import Vec3
 from companion.errors import ScenarioError
 
@@ -190,12 +190,7 @@ def load_scenario(name_or_path: str) -> Scenario:
         text = (resources.files("companion") / "data" / "scenarios" / f"{name_or_path}.yaml").read_text()
         where, name = f"scenario {name_or_path}", name_or_path
     elif p.suffix in (".yaml", ".yml") or p.exists():
-        try:
-            text = p.read_text(encoding="utf-8")
-        except FileNotFoundError as err:
-            raise ScenarioError(f"{p}: no such file") from err
-        except (OSError, UnicodeDecodeError) as err:
-            raise ScenarioError(f"{p}: cannot read: {err}") from err
+        text = read_yaml_text(p, ScenarioError)
         where, name = str(p), p.stem
     else:
         raise ScenarioError(f"unknown scenario {name_or_path!r} (built-in: {', '.join(builtin_scenarios())}; "
