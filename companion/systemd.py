@@ -18,6 +18,7 @@ class Notifier:
     def __init__(self, address: str | None = None) -> None:
         addr = address if address is not None else os.environ.get("NOTIFY_SOCKET")
         self.dropped = 0  # messages not sent because the receiver's queue was full
+        self.failures = 0  # messages not sent for another error (a socket gone): logged the first time, then 1 in 100
         self._sock: socket.socket | None = None
         self._addr: str | bytes | None = None
         if addr:
@@ -44,7 +45,9 @@ class Notifier:
             self.dropped += 1
             return False
         except OSError as err:
-            log.warning("sd_notify failed: %s", err)
+            self.failures += 1
+            if self.failures == 1 or self.failures % 100 == 0:  # not once a tick: say it, then now and then
+                log.warning("sd_notify failed (%d times): %s", self.failures, err)
             return False
 
     def ready(self, status: str = "") -> bool:

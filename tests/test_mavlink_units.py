@@ -67,7 +67,8 @@ def test_urls_parse_and_bad_ones_raise_a_link_error_naming_the_url() -> None:
     assert str(parse_url("udp:0.0.0.0:14540")) == "udpin:0.0.0.0:14540"
     assert parse_url("udpout:127.0.0.1:14550").kind == "udpout"
     for bad in ("udpin:127.0.0.1", "tcp:127.0.0.1", "serial:ttyACM0", "udpin:127.0.0.1:x",
-                "udpout:127.0.0.1:0", "foo:1.2.3.4:5"):
+                "udpout:127.0.0.1:0", "foo:1.2.3.4:5", "udpout:127.0.0.1:1_4540", "udpout:127.0.0.1:+14540",
+                "udpout:127.0.0.1: 14540", "udpout:127.0.0.1:\u0661\u0664\u0665\u0664\u0660"):  # (int() takes these)
         with pytest.raises(LinkError, match="mavlink url"):
             parse_url(bad)
 

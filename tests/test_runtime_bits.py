@@ -71,6 +71,17 @@ def test_notifier_sends_datagrams_to_notify_socket(tmp_path: Path):
     srv.close()
 
 
+def test_a_notify_socket_that_is_gone_is_logged_once_not_every_tick(tmp_path: Path, caplog):
+    import logging
+
+    n = Notifier(str(tmp_path / "gone.sock"))  # NOTIFY_SOCKET names a socket nobody listens on
+    with caplog.at_level(logging.WARNING, logger="companion.systemd"):
+        sent = [n.watchdog() for _ in range(150)]
+    assert not any(sent) and n.failures == 150
+    assert len([r for r in caplog.records if "sd_notify failed" in r.message]) == 2  # the 1st and the 100th
+    n.close()
+
+
 def test_notifier_without_socket_is_a_no_op(monkeypatch):
     monkeypatch.delenv("NOTIFY_SOCKET", raising=False)
     n = Notifier()

@@ -91,10 +91,9 @@ def parse_url(url: str) -> LinkUrl:
         host = host[1:-1]
     elif ":" in host:
         raise LinkError(f"mavlink url {url!r}: expected {scheme}:HOST:PORT (IPv6 hosts go in brackets)")
-    try:
-        port = int(port_s)
-    except ValueError as err:
-        raise LinkError(f"mavlink url {url!r}: port {port_s!r} is not a number") from err
+    if not (port_s.isascii() and port_s.isdigit()):  # (int() would take "1_4540", " 14540" or "+14540")
+        raise LinkError(f"mavlink url {url!r}: port {port_s!r} is not a number")
+    port = int(port_s)
     if not (0 <= port <= 65535) or (kind in ("udpout", "tcp") and port == 0):
         raise LinkError(f"mavlink url {url!r}: port {port} out of range")
     if not host:
