@@ -138,6 +138,12 @@ def test_a_negative_seed_in_a_scenario_is_one_line_in_sim_and_vehicle_sim(
     assert "neg.yaml: runs[0].seed" in one_error_line(capsys)
 
 
+def test_a_scenario_that_is_an_endless_device_is_refused_unread(capsys: pytest.CaptureFixture[str]) -> None:
+    """/dev/zero as the scenario was read whole: 15 GB before the kernel killed it (and a training beside)."""
+    assert main(["vehicle-sim", "--scenario", "/dev/zero", "--mavlink", "udpout:127.0.0.1:9", "--duration", "1"]) == 2
+    assert "/dev/zero: larger than 1 MiB" in one_error_line(capsys)
+
+
 def test_record_from_a_scenario_with_a_negative_seed_writes_nothing(tmp_path: Path,
                                                                     capsys: pytest.CaptureFixture[str]) -> None:
     cfg = tmp_path / "cam.yaml"
