@@ -50,6 +50,15 @@ def test_empty_file_gives_the_defaults(tmp_path: Path):
         ({"mavlink": {"baud": -10**400}}, "mavlink.baud: number out of range (401 digits)"),
         ({"guidance": []}, "guidance: expected a mapping"),
         ([1, 2], "expected a mapping at the top level"),
+        # values the daemon could not fly with
+        ({"mavlink": {"heartbeat_timeout_s": 0.5}}, "mavlink.heartbeat_timeout_s: expected more than PX4's heartbeat"),
+        ({"guidance": {"link_timeout_s": 1.0}}, "guidance.link_timeout_s: expected more than PX4's heartbeat"),
+        ({"camera": {"fps": 5, "frame_timeout_s": 0.2}}, "camera.frame_timeout_s: expected more than one frame period"),
+        ({"camera": {"fps": 10}, "guidance": {"frame_stale_s": 0.1}}, "guidance.frame_stale_s: expected more than one"),
+        ({"mavlink": {"component_id": 1}}, "mavlink.component_id: 1/1 is the autopilot's own address"),
+        ({"mavlink": {"url": "bogus://x"}}, "mavlink.url: mavlink url 'bogus://x': unknown scheme"),
+        ({"mavlink": {"gcs_url": "udpin:0.0.0.0:port"}}, "mavlink.gcs_url: mavlink url"),
+        ({"mavlink": {"url": "serial:/dev/ttyS0", "baud": 1300}}, "mavlink.baud: "),
     ],
 )
 def test_bad_values_are_rejected_with_the_file_and_key_path(tmp_path: Path, doc, needle):
@@ -90,25 +99,6 @@ def test_plain_yaml_numbers_still_load(tmp_path: Path):
     cfg = load_config(p)
     assert (cfg.guidance.hold_time_s, cfg.guidance.abort_hold_s, cfg.guidance.rate_hz) == (10.0, 2.5, 50)
     assert cfg.detector.spin_wait is True and cfg.camera.serial == "012345"
-
-
-@pytest.mark.parametrize(("doc", "needle"), [
-    ({"mavlink": {"heartbeat_timeout_s": 0.5}}, "mavlink.heartbeat_timeout_s: expected more than PX4's heartbeat"),
-    ({"guidance": {"link_timeout_s": 1.0}}, "guidance.link_timeout_s: expected more than PX4's heartbeat"),
-    ({"camera": {"fps": 5, "frame_timeout_s": 0.2}}, "camera.frame_timeout_s: expected more than one frame period"),
-    ({"camera": {"fps": 10}, "guidance": {"frame_stale_s": 0.1}}, "guidance.frame_stale_s: expected more than one"),
-    ({"mavlink": {"component_id": 1}}, "mavlink.component_id: 1/1 is the autopilot's own address"),
-    ({"mavlink": {"url": "bogus://x"}}, "mavlink.url: mavlink url 'bogus://x': unknown scheme"),
-    ({"mavlink": {"gcs_url": "udpin:0.0.0.0:port"}}, "mavlink.gcs_url: mavlink url"),
-    ({"mavlink": {"url": "serial:/dev/ttyS0", "baud": 1300}}, "mavlink.baud: "),
-])
-def test_values_the_daemon_could_not_fly_with_are_refused_by_the_check(tmp_path: Path, doc, needle):
-    p = tmp_path / "bad.yaml"
-    p.write_text(yaml.safe_dump(doc))
-    with pytest.raises(ConfigError) as info:
-        load_config(p)
-    msg = str(info.value)
-    assert needle in msg and str(p) in msg and "\n" not in msg, msg
 
 
 def test_a_file_too_large_for_a_configuration_is_refused_unread(tmp_path: Path):
