@@ -28,10 +28,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from companion.camera.base import BaseSource
-from companion.config import Config
+from companion.config import Config, GuidanceConfig
 from companion.domain import ApproachState, AutopilotStatus, RGBDFrame, Setpoint
 from companion.errors import CameraError, CompanionError, FrameTimeoutError, LinkError
-from companion.guidance import Guidance, GuidanceInputs, OperatorCommand, TickInputs, entry_refusal
+from companion.guidance import Guidance, GuidanceInputs, OperatorCommand, TickInputs, entry_refusal, frames_problem
 from companion.mailbox import Mailbox
 from companion.mavlink.commands import ApproachCommand
 from companion.mavlink.link import MavLink
@@ -99,13 +99,11 @@ ARM_PERCEPTION_S = 2.0
 
 
 def arm_perception_refusal(now_ns: int, t_last_frame_ns: int | None, t_last_processed_ns: int | None,
-                           frame_stale_s: float) -> str | None:
+                           cfg: GuidanceConfig) -> str | None:
     """Why camera or perception rule out arming now (the daemon's clock, ns), or None. Pure."""
-    if t_last_frame_ns is None:
-        return "no camera frames"
-    frame_age_s = (now_ns - t_last_frame_ns) / 1e9
-    if frame_age_s > frame_stale_s:
-        return f"camera frames stale ({frame_age_s:.2f} s old)"
+    problem = frames_problem(t_last_frame_ns, now_ns, cfg)  # (what guidance requires of every tick)
+    if problem is not None:
+        return problem
     if t_last_processed_ns is None:
         return "perception has not finished a frame yet"
     processed_age_s = (now_ns - t_last_processed_ns) / 1e9
@@ -482,7 +480,7 @@ class Daemon:
                                                vehicle=self.link.vehicle_state_latest()), now, self.cfg.guidance)
         if refusal is None:
             refusal = arm_perception_refusal(now, self._t_last_frame_ns, self._t_last_processed_ns,
-                                             self.cfg.guidance.frame_stale_s)
+                                             self.cfg.guidance)
         if refusal is not None:
             log.info("arm refused: %s", refusal)
             return int(MavResult.DENIED), refusal

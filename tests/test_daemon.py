@@ -305,18 +305,20 @@ def test_the_watchdog_is_withheld_only_for_what_a_restart_fixes():
 
 
 def test_arming_needs_fresh_frames_and_working_perception():
+    from companion.config import GuidanceConfig
     from companion.daemon import ARM_PERCEPTION_S, arm_perception_refusal
 
+    g = GuidanceConfig(frame_stale_s=0.5)
     s = 10**9
     now = 100 * s
-    assert arm_perception_refusal(now, now - s // 10, now - s // 5, 0.5) is None
-    assert arm_perception_refusal(now, None, None, 0.5) == "no camera frames"
-    assert "stale (0.60 s old)" in (arm_perception_refusal(now, now - 6 * s // 10, now, 0.5) or "")
-    assert arm_perception_refusal(now, now - s // 2, now, 0.5) is None  # the limit itself is still fresh
-    assert "not finished a frame" in (arm_perception_refusal(now, now, None, 0.5) or "")
+    assert arm_perception_refusal(now, now - s // 10, now - s // 5, g) is None
+    assert arm_perception_refusal(now, None, None, g) == "no camera frames"
+    assert "stale (0.60 s old)" in (arm_perception_refusal(now, now - 6 * s // 10, now, g) or "")
+    assert arm_perception_refusal(now, now - s // 2, now, g) is None  # the limit itself is still fresh
+    assert "not finished a frame" in (arm_perception_refusal(now, now, None, g) or "")
     late = now - round((ARM_PERCEPTION_S + 0.5) * s)
-    assert "no frame processed for 2.5 s" in (arm_perception_refusal(now, now, late, 0.5) or "")
-    assert arm_perception_refusal(now, now, now - round(ARM_PERCEPTION_S * s), 0.5) is None
+    assert "no frame processed for 2.5 s" in (arm_perception_refusal(now, now, late, g) or "")
+    assert arm_perception_refusal(now, now, now - round(ARM_PERCEPTION_S * s), g) is None
 
 
 @pytest.mark.parametrize(("end", "rc", "said"), [

@@ -54,6 +54,7 @@ __all__ = [
     "drift_problem",
     "entry_refusal",
     "estimate_is_finite",
+    "frames_problem",
     "link_problem",
     "next_state",
     "should_hand_back",
@@ -159,6 +160,16 @@ def link_problem(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> st
     return None
 
 
+def frames_problem(t_last_frame_ns: int | None, now_ns: int, cfg: GuidanceConfig) -> str | None:
+    """Why the camera frames cannot be relied on now (none yet, or older than ``frame_stale_s``), or None."""
+    if t_last_frame_ns is None:
+        return "no camera frames"
+    frame_age = _age_s(now_ns, t_last_frame_ns)
+    if frame_age > cfg.frame_stale_s:
+        return f"camera frames stale ({frame_age:.2f} s old)"
+    return None
+
+
 def target_problem(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> str | None:
     """Why the sleeve estimate cannot be flown to now, or None.
 
@@ -170,11 +181,9 @@ def target_problem(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> 
     ``max_target_jump_deg`` of the sleeve identified then (``approached``): another sleeve, or the estimate
     walked away, is never followed.
     """
-    if inputs.t_last_frame_ns is None:
-        return "no camera frames"
-    frame_age = _age_s(now_ns, inputs.t_last_frame_ns)
-    if frame_age > cfg.frame_stale_s:
-        return f"camera frames stale ({frame_age:.2f} s old)"
+    problem = frames_problem(inputs.t_last_frame_ns, now_ns, cfg)
+    if problem is not None:
+        return problem
     e = inputs.estimate
     if e is None:
         return "no sleeve estimate"
