@@ -10,8 +10,8 @@ from pathlib import Path
 
 from companion.errors import CompanionError
 
-__all__ = ["check_output_dir", "check_output_file", "keep_mode", "rename_target", "replace_atomic", "write_text_atomic",
-           "writes_in_place"]
+__all__ = ["check_distinct_outputs", "check_output_dir", "check_output_file", "keep_mode", "rename_target",
+           "replace_atomic", "write_text_atomic", "writes_in_place"]
 
 
 def _parent_writable(p: Path) -> None:
@@ -42,6 +42,19 @@ def check_output_file(path: str | os.PathLike[str], *, force: bool = True,
         return p
     _parent_writable(rename_target(p) if atomic else p)
     return p
+
+
+def check_distinct_outputs(named: Iterable[tuple[str, Path]]) -> None:
+    """No two outputs (``(flag, path)`` pairs) are the same file: the later one would overwrite the earlier.
+    A ``CompanionError`` names the file and both flags."""
+    from companion.errors import CompanionError
+
+    seen: dict[Path, str] = {}
+    for flag, path in named:
+        key = path.resolve()
+        if key in seen:
+            raise CompanionError(f"{path}: named for two outputs ({seen[key]}, {flag}); give each its own file")
+        seen[key] = flag
 
 
 def check_output_dir(path: str | os.PathLike[str]) -> Path:

@@ -28,7 +28,7 @@ from companion.camera.base import open_recording
 from companion.camera.mcap_source import McapSource, _scan_topics, check_mcap_file
 from companion.config import Config, load_config
 from companion.errors import CompanionError, RecordingError
-from companion.outputs import check_output_dir, check_output_file, write_text_atomic
+from companion.outputs import check_distinct_outputs, check_output_dir, check_output_file, write_text_atomic
 from companion.pipeline import BoxDetector
 from companion.replay import (  # FrameStats, Gap, frame_stats: kept importable from here
     GAP_FACTOR,
@@ -198,12 +198,7 @@ def run(args: argparse.Namespace) -> int:
     if args.report:
         check_output_dir(args.report)
         outs.extend(("--report", Path(args.report) / name) for name in REPORT_FILES)
-    seen: dict[Path, str] = {}
-    for flag, o in outs:  # one file named for two outputs: the later one would overwrite the earlier
-        key = o.resolve()
-        if key in seen and seen[key] != flag:
-            raise CompanionError(f"{o}: named for two outputs ({seen[key]}, {flag}); give each its own file")
-        seen[key] = flag
+    check_distinct_outputs(outs)
     if args.report:
         try:
             import matplotlib  # noqa: F401

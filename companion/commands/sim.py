@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from companion.errors import CompanionError
-from companion.outputs import check_output_file, replace_atomic, write_text_atomic
+from companion.outputs import check_distinct_outputs, check_output_file, replace_atomic, write_text_atomic
 
 if TYPE_CHECKING:
     from companion.sim.scenario import Scenario
@@ -106,26 +106,21 @@ def _check_outputs(args: argparse.Namespace, scenario: Scenario) -> None:
     from companion.sim.closed_loop import record_paths
 
     inputs = [args.config, args.scenario if Path(args.scenario).is_file() else None]
-    outs: list[Path] = []
+    outs: list[tuple[str, Path]] = []
     if args.json:
-        outs.append(check_output_file(args.json, inputs=inputs, atomic=True))
+        outs.append(("--json", check_output_file(args.json, inputs=inputs, atomic=True)))
     if args.plot:
         try:
             import matplotlib  # noqa: F401 - only whether it is there
         except ImportError as err:
             raise CompanionError("--plot needs matplotlib: pip install 'companion[plot]'") from err
-        outs.append(check_output_file(args.plot, inputs=inputs, atomic=True))
+        outs.append(("--plot", check_output_file(args.plot, inputs=inputs, atomic=True)))
     if args.record:
         if Path(args.record).is_dir():
             raise CompanionError(f"{args.record}: is a directory (give --record a file name)")
         for rec in record_paths(scenario, args.record, args.run).values():
-            outs.append(check_output_file(rec, force=args.force, inputs=inputs, atomic=True))
-    seen: dict[Path, Path] = {}
-    for o in outs:
-        key = o.resolve()
-        if key in seen:
-            raise CompanionError(f"{o}: named for two outputs (--json, --plot, --record); give each its own file")
-        seen[key] = o
+            outs.append(("--record", check_output_file(rec, force=args.force, inputs=inputs, atomic=True)))
+    check_distinct_outputs(outs)
 
 
 def _sim(args: argparse.Namespace) -> int:
