@@ -124,3 +124,37 @@ def test_a_non_finite_loss_or_gradient_never_reaches_the_weights_or_the_ema() ->
     assert training_step(model(x)["cls"].sigmoid().sum(), model, opt, ema)  # a good step still steps
     assert any(not torch.equal(a, b) for a, b in zip(after, snapshot(), strict=True))
     assert all(torch.isfinite(t).all() for t in snapshot() if t.is_floating_point())
+
+
+def test_inside_crops_never_show_padding_beside_an_edge_sleeve() -> None:
+    """A sleeve at the left or right image edge lies at the input edge at inference; the crops used to put
+    a grey strip between it and the crop edge every time."""
+    import numpy as np
+
+    img = np.full((128, 320, 3), 200, np.uint8)  # uniform: a crop is uniform unless it shows padding
+    boxes = [np.array([[3.0, 64.0, 6.0, 4.0, 0.0], [316.0, 40.0, 8.0, 4.0, 0.0]], np.float32)]
+    for inside, padded in ((True, False), (False, True)):
+        rng = np.random.default_rng(3)
+        x, ts = train_detector.sample_batch(rng, [img], boxes, 64, 96, pos_frac=0.8, inside=inside)
+        flat = x.flatten(2).std(2).amax(1)  # per crop: largest channel std
+        assert bool((flat > 1e-6).any()) == padded
+        if inside:  # the left sleeve, when in a crop, is where it is in the image (the crop starts at x 0)
+            xs = [float(v) for t in ts for v in t[:, 0]]
+            assert 3.0 in xs
+
+
+def test_cut_min_frac_decides_whether_a_cut_sleeve_keeps_its_label() -> None:
+    import numpy as np
+
+    half_out = np.array([[0.0, 50.0, 40.0, 4.0, 0.0]], np.float32)  # half of it left of the crop
+    assert len(train_detector._clip_boxes(half_out, 0.0, 0.0, 100, min_frac=0.4)) == 1
+    assert len(train_detector._clip_boxes(half_out, 0.0, 0.0, 100, min_frac=0.6)) == 0
+    kept = train_detector._clip_boxes(half_out, 0.0, 0.0, 100, min_frac=0.4)
+    assert abs(float(kept[0, 2]) - 20.0) < 1e-3 and abs(float(kept[0, 0]) - 10.0) < 1e-3
+
+
+def test_a_cut_min_frac_outside_zero_to_one_is_refused_before_anything_is_written(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit, match="--cut-min-frac"):
+        train_detector.main(["--data", str(tmp_path / "none"), "--out", str(tmp_path / "run"),
+                             "--cut-min-frac", "0"])
+    assert not (tmp_path / "run").exists()

@@ -87,8 +87,9 @@ def _corners(b: np.ndarray) -> np.ndarray:
     return np.stack([ctr - ux - uy, ctr + ux - uy, ctr + ux + uy, ctr - ux + uy]).astype(np.float32)
 
 
-def _clip_boxes(bx: np.ndarray, x0: float, y0: float, size: int) -> np.ndarray:
-    """Boxes shifted into a crop; boxes cut by the crop edge become the rectangle of their visible part."""
+def _clip_boxes(bx: np.ndarray, x0: float, y0: float, size: int, min_frac: float = 0.25) -> np.ndarray:
+    """Boxes shifted into a crop; boxes cut by the crop edge become the rectangle of their visible part, or
+    go (no label) with under ``min_frac`` of their box area inside."""
     out = []
     rect = np.array([[0, 0], [size, 0], [size, size], [0, size]], np.float32)
     for b in bx:
@@ -101,7 +102,7 @@ def _clip_boxes(bx: np.ndarray, x0: float, y0: float, size: int) -> np.ndarray:
             continue
         area, poly = cv2.intersectConvexConvex(cs, rect)
         full = float(bb[2] * bb[3])
-        if poly is None or area <= 0 or full <= 0 or area / full < 0.25:
+        if poly is None or area <= 0 or full <= 0 or area / full < min_frac:
             continue
         (cx, cy), (w, h), a = cv2.minAreaRect(poly.reshape(-1, 2))
         ob = OrientedBox.from_sides(cx, cy, w, h, math.radians(a))
@@ -123,10 +124,18 @@ def sample_batch(
     cut_frac: float = 0.0,
     stretch: ContrastStretch | None = None,
     frame_p: np.ndarray | None = None,
+    inside: bool = False,
+    cut_min_frac: float = 0.25,
 ) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """``pos_frac`` of the crops are placed on a sleeve: normally holding it whole; ``cut_frac`` of those
     anywhere overlapping its bounding box instead, so the crop edge cuts it the way the left and right input
-    edges cut a sleeve at the image border (the label becomes its visible part, or none under 25 %).
+    edges cut a sleeve at the image border (the label becomes its visible part, or none under
+    ``cut_min_frac`` of its box).
+
+    ``inside``: crops stay inside the (letterboxed) input, so a sleeve cut by the left or right image edge
+    lies at the crop edge, as it lies at the input edge at inference; otherwise a crop may reach up to a
+    tenth of its size past an edge into grey padding, and a sleeve at the left or right image edge is
+    always seen beside a grey strip (4 to 38 px wide for a 384 px crop) that the deployed model never sees.
 
     With ``stretch`` (the model's input contrast stretch) each crop is stretched with the statistics of its
     whole colour-jittered image, which is what the deployed model computes on its input; the colour jitter
@@ -164,12 +173,14 @@ def sample_batch(
         else:
             x0 = int(rng.integers(-crop // 10, max(W - crop + crop // 10, 1)))
             y0 = int(rng.integers(-crop // 10, max(H - crop + crop // 10, 1)))
+        if inside:
+            x0, y0 = min(max(x0, 0), max(W - crop, 0)), min(max(y0, 0), max(H - crop, 0))
         canvas = np.full((crop, crop, 3), PAD, np.uint8)
         sx0, sy0 = max(x0, 0), max(y0, 0)
         sx1, sy1 = min(x0 + crop, W), min(y0 + crop, H)
         if sx1 > sx0 and sy1 > sy0:
             canvas[sy0 - y0 : sy1 - y0, sx0 - x0 : sx1 - x0] = im[sy0:sy1, sx0:sx1]
-        t = _clip_boxes(bx, x0, y0, crop) if len(bx) else np.zeros((0, 5), np.float32)
+        t = _clip_boxes(bx, x0, y0, crop, cut_min_frac) if len(bx) else np.zeros((0, 5), np.float32)
         if rng.random() < 0.5:  # horizontal flip
             canvas = canvas[:, ::-1]
             t[:, 0] = crop - t[:, 0]
@@ -340,6 +351,8 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         )
     except ValueError as err:
         raise SystemExit(f"--stretch-ref / --stretch-max: {err}") from None
+    if not 0.0 < args.cut_min_frac <= 1.0:
+        raise SystemExit(f"--cut-min-frac: expected a share in (0, 1], got {args.cut_min_frac}")
     fw = read_frame_weights(args.frame_weights) if args.frame_weights else None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -397,7 +410,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             g["lr"] = lr
         x, tg = sample_batch(
             rng, imgs, boxes, args.batch, args.crop, cut_frac=args.cut_frac, stretch=model.stretch,
-            frame_p=frame_p,
+            frame_p=frame_p, inside=args.crop_inside, cut_min_frac=args.cut_min_frac,
         )
         model.train()
         loss, parts = crit(model.forward_stretched(x), tg)
@@ -480,6 +493,11 @@ def build_argparser() -> argparse.ArgumentParser:
     ap.add_argument("--crop", type=int, default=320)
     ap.add_argument("--cut-frac", type=float, default=0.0,
                     help="share of sleeve crops placed to cut the sleeve at the crop edge (see sample_batch)")
+    ap.add_argument("--cut-min-frac", type=float, default=0.25,
+                    help="a sleeve cut by the crop edge keeps its label with at least this share of its box inside")
+    ap.add_argument("--crop-inside", action="store_true",
+                    help="crops never reach past the input's edges (see sample_batch); default: up to a tenth "
+                    "of the crop past them")
     ap.add_argument("--lr", type=float, default=0.002)
     ap.add_argument("--lrf", type=float, default=0.02, help="final lr as a fraction of --lr")
     ap.add_argument("--weight-decay", type=float, default=0.0005)
