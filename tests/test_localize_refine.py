@@ -269,3 +269,32 @@ def test_refinement_never_returns_a_box_outside_the_image_or_of_negative_size(ca
         c = b.corners_px()
         assert c[:, 0].min() >= -1.0 and c[:, 0].max() <= w and c[:, 1].min() >= -1.0 and c[:, 1].max() <= h
         assert res.n_pixels >= 5
+
+
+def _conductor_sleeve_scene(length_px: float = 200.0) -> np.ndarray:
+    """640x480: ground at 9 m, a horizontal conductor (8 px) at 1 m, a sleeve (24 px) on it, centre x 320.5."""
+    d = np.full((480, 640), 9.0, np.float32)
+    d[237:245, :] = 1.0
+    if length_px:
+        x0 = round(320.5 - length_px / 2)
+        d[229:253, x0 : x0 + int(length_px)] = 1.0
+    return d
+
+
+def test_a_fit_still_cut_by_its_grown_region_is_not_refined() -> None:
+    """A coarse box too short and shifted: the first fit ran into its region of interest, the retry with a
+    grown region failed, and the first (cut) fit was returned as refined: centre 8.7 cm off at 1 m."""
+    depth = _conductor_sleeve_scene()
+    res = refine_box(depth, OrientedBox(360.5, 240.6, 100.0, 28.0, 0.0, 0.8), LocalizationConfig())
+    assert not res.refined and "region of interest" in res.reason
+    # the same sleeve, a coarse box of about its size: refined, centred
+    ok = refine_box(depth, OrientedBox(322.0, 240.6, 190.0, 28.0, 0.0, 0.8), LocalizationConfig())
+    assert ok.refined and abs(ok.box.cx_px - 320.0) < 2.0, (ok.reason, ok.box)
+
+
+def test_a_bare_conductor_is_not_refined_into_a_sleeve() -> None:
+    """A detector false positive on a conductor with no sleeve: the conductor runs past any region."""
+    depth = _conductor_sleeve_scene(length_px=0.0)
+    for length in (200.0, 120.0):
+        res = refine_box(depth, OrientedBox(320.0, 240.0, length, 24.0, 0.0, 0.6), LocalizationConfig())
+        assert not res.refined, res.reason

@@ -250,3 +250,61 @@ def test_observe_on_a_pitched_vehicle_at_docking_height_has_no_bias_along_the_ax
     err = np.asarray(obs.p_ned_m[:2]) - np.asarray(p_sleeve[:2])
     along = float(err @ np.array([math.cos(syaw), math.sin(syaw)]))
     assert abs(along) < 0.002, err  # 9 mm with the centre ray
+
+
+def test_a_sleeve_cut_by_the_edge_inside_the_no_depth_band_gives_no_observation() -> None:
+    """Aligned depth has no data along the colour image's edges: a sleeve running off the image ended in
+    the depth short of the edge, and its visible part was observed as a whole sleeve (2.6-5.4 cm off)."""
+    from companion.domain import RGBDFrame
+
+    intr = CameraIntrinsics.from_hfov(848, 480, 87.0)
+    state = VehicleState(0, (0.0, 0.0, -10.0))
+    # a vertical sleeve whose lower part runs off the image (centre 40 px below it)
+    for band in (0, 8, 30):
+        d = _depth_scene(424, 520)
+        if band:
+            d[480 - band:, :] = 0.0  # no depth in the last rows
+        box = OrientedBox(424, 455, 90, 18, math.pi / 2, 0.9)  # the detector's box of the visible part
+        assert box.touches_border(848, 480)
+        assert observe(RGBDFrame(np.zeros((480, 848, 3), np.uint8), d, intr, 0, 0), box, state, Config()) is None
+    # the same band under a sleeve that ends well inside the image: observed (the conductor's depth beyond it)
+    d = _depth_scene(424, 240, length_px=438.0)
+    d[480 - 8:, :] = 0.0
+    d[:8, :] = 0.0
+    box = OrientedBox(424, 240, 438 * 1.15, 18, math.pi / 2, 0.9)
+    o = observe(RGBDFrame(np.zeros((480, 848, 3), np.uint8), d, intr, 0, 0), box, state, Config())
+    assert o is not None and o.refined
+
+
+def test_ends_in_missing_depth_looks_only_past_the_ends_out_to_the_edge() -> None:
+    from companion.localize.transforms import ends_in_missing_depth
+
+    d = np.full((100, 200), 5.0, np.float32)
+    box = OrientedBox(100, 50, 60, 8, 0.0)  # ends at x 70 and 130
+    assert not ends_in_missing_depth(d, box, 0.3, 10.0)
+    d[:, 170:] = 0.0  # 30 of the 69 px past the right end missing: under half
+    assert not ends_in_missing_depth(d, box, 0.3, 10.0)
+    d[:, 140:] = 0.0  # 60 of 69 missing
+    assert ends_in_missing_depth(d, box, 0.3, 10.0)
+    d[:, 140:] = 5.0
+    d[:, :60] = np.nan  # the left side: 60 of 69 not finite
+    assert ends_in_missing_depth(d, box, 0.3, 10.0)
+    d[:] = 5.0
+    assert not ends_in_missing_depth(d, OrientedBox(100, 50, 200, 8, 0.0), 0.3, 10.0)  # ends at the edges
+
+
+def test_a_box_the_depth_does_not_refine_gives_no_observation() -> None:
+    """A false positive on a flat surface: refinement rejects it (no sleeve in the depth), and the detector's
+    box alone used to be observed (3x sigma), so 8 of them made the tracker confident of a sleeve that is
+    not there."""
+    from companion.domain import RGBDFrame
+
+    K = CameraIntrinsics(640, 480, 400.0, 400.0, 319.5, 239.5)
+    rng = np.random.default_rng(0)
+    depth = (1.5 + rng.normal(0, 0.002, (480, 640))).astype(np.float32)
+    box = OrientedBox(320, 240, 200, 24, 0.3, 0.6)
+    from companion.localize.refine import refine_box
+
+    assert not refine_box(depth, box, Config().localization).refined
+    frame = RGBDFrame(np.zeros((480, 640, 3), np.uint8), depth, K, 0, 0)
+    assert observe(frame, box, VehicleState(0, (0.0, 0.0, -10.0)), Config()) is None

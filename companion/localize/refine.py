@@ -195,16 +195,21 @@ def refine_box(depth_m: npt.NDArray[np.floating], coarse: OrientedBox, cfg: Loca
     """Refine ``coarse`` on the aligned depth image (metres, 0 = no data). Never raises on bad data.
 
     When the sleeve runs into the edge of the region of interest (the coarse box was too short), the
-    refinement is run once more with the margin grown by half the coarse length.
+    refinement is run once more with the margin grown by half the coarse length; a sleeve that still runs
+    into it (or a second run that fails) is not refined: the fit's centre and length would be the region's,
+    not the sleeve's (and a bare conductor, which runs past any region, is no sleeve).
     """
     if depth_m.ndim != 2:
         raise ValueError(f"depth must be a 2-D image, got shape {depth_m.shape}")
     res, truncated = _refine_once(depth_m, coarse, cfg, 0.0)
-    if truncated:
-        again, _ = _refine_once(depth_m, coarse, cfg, 0.5 * coarse.length_px)
-        if again.refined:
-            return again
-    return res
+    if not truncated:
+        return res
+    again, still = _refine_once(depth_m, coarse, cfg, 0.5 * coarse.length_px)
+    if again.refined and not still:
+        return again
+    H, W = depth_m.shape
+    why = "the sleeve runs past its grown region of interest" if again.refined or still else again.reason
+    return Refinement(_sanitise(coarse, W, H), False, f"cut by the region of interest ({why})", again.roi)
 
 
 def _refine_once(depth_m: npt.NDArray[np.floating], coarse: OrientedBox, cfg: LocalizationConfig,

@@ -7,7 +7,9 @@ filter for a constant with a small process noise (the vehicle's local position e
 the filter keeps listening and the reported sigma grows while no observation arrives.
 
 Measurement noise: ``tracker_meas_sigma_m`` scaled by ``max(1, (distance / 2 m)^2)`` (depth noise grows as
-Z^2), combined with the observation's own depth spread, tripled for unrefined (coarse-box) observations;
+Z^2), combined with the observation's own depth spread, tripled for unrefined (coarse-box) observations
+(``observe`` makes none: a box the depth does not refine gives no observation; the tripling stays for
+observations from elsewhere);
 ``tracker_meas_sigma_yaw_deg`` scaled by ``max(1, 50 px / length_px)`` (short boxes give poor angles).
 
 Gating: an observation whose Mahalanobis distance exceeds ``tracker_gate_sigma`` in position or in yaw is

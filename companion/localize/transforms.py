@@ -40,6 +40,7 @@ __all__ = [
     "axis_ned",
     "axis_yaw_ned",
     "camera_to_ned",
+    "ends_in_missing_depth",
     "interpolate_vehicle_state",
     "normalized_ray",
     "observe",
@@ -126,14 +127,55 @@ def axis_yaw_ned(intrinsics: CameraIntrinsics, box: OrientedBox, centre_cam_m: F
 
 
 BORDER_MARGIN_PX = 2.0  # a box this close to the image edge is taken as cut by it
+MIN_VALID_BEYOND_END = 0.5  # share of valid depth needed between a refined end and the image edge
+
+
+def ends_in_missing_depth(depth_m: npt.NDArray[np.floating], fine: OrientedBox, min_depth_m: float,
+                          max_depth_m: float) -> bool:
+    """Whether either end of the refined box is followed, out to the image edge along its axis, by mostly
+    missing depth (under ``MIN_VALID_BEYOND_END`` valid on three lines across the middle half of its
+    width): the sleeve may go on there unseen by the depth camera. An end with nothing beyond it (at
+    the edge) is not judged here (``touches_border`` is)."""
+    H, W = depth_m.shape
+    c, s = math.cos(fine.angle_rad), math.sin(fine.angle_rad)
+    n_u, n_v = -s, c  # across the axis
+    for sign in (-1.0, 1.0):
+        u0 = fine.cx_px + sign * c * fine.length_px / 2.0
+        v0 = fine.cy_px + sign * s * fine.length_px / 2.0
+        # steps of 1 px from just past the end to the edge
+        t_max = math.inf
+        for p0, d, lim in ((u0, sign * c, W - 1), (v0, sign * s, H - 1)):
+            if d > 1e-9:
+                t_max = min(t_max, (lim - p0) / d)
+            elif d < -1e-9:
+                t_max = min(t_max, -p0 / d)
+        if not math.isfinite(t_max) or t_max < 1.0:
+            continue
+        t = np.arange(1.0, t_max + 1e-9)
+        vals = []
+        for off in (-0.25, 0.0, 0.25):
+            uu = np.rint(u0 + sign * c * t + off * fine.width_px * n_u).astype(np.int64)
+            vv = np.rint(v0 + sign * s * t + off * fine.width_px * n_v).astype(np.int64)
+            ok = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
+            vals.append(np.asarray(depth_m[vv[ok], uu[ok]], dtype=np.float64))
+        d_all = np.concatenate(vals)
+        with np.errstate(invalid="ignore"):
+            valid = np.count_nonzero((d_all > min_depth_m) & (d_all < max_depth_m))
+        if d_all.size and valid < MIN_VALID_BEYOND_END * d_all.size:
+            return True
+    return False
 
 
 def observe(frame: RGBDFrame, box: OrientedBox, vehicle_state: VehicleState, cfg: Config
             ) -> SleeveObservation | None:
     """One frame's sleeve observation in local NED from a coarse detector box; None when the sleeve is cut by
     the image edge (the detector's centre outside the image, or the refined box within ``BORDER_MARGIN_PX``
-    of the edge: its centre and length would be those of the visible part), when there is no usable depth at
-    the sleeve, or when its measured size is implausible (outside half / 1.5x the configured ranges).
+    of the edge: its centre and length would be those of the visible part; or, where the detector's box
+    reaches the edge, a refined end with no depth between it and the edge (``ends_in_missing_depth``):
+    aligned depth has no data in a band along the colour image's edges, so the depth fit of a sleeve cut by
+    the edge can end short of it), when the depth does not refine the box (the depth there does not show a
+    whole sleeve: no estimate rather than one from the detector's box alone), when there is no usable depth
+    at the sleeve, or when its measured size is implausible (outside half / 1.5x the configured ranges).
 
     So a sleeve must fit in the image at the docking height: along the image's short axis (the sleeve's
     direction once docked) about ``dock_height_m * height_px / fy`` (1.1 m at 1 m for the D455 colour
@@ -143,7 +185,10 @@ def observe(frame: RGBDFrame, box: OrientedBox, vehicle_state: VehicleState, cfg
     if not (0.0 <= box.cx_px < intr.width_px and 0.0 <= box.cy_px < intr.height_px):
         return None  # the detector's centre outside the image: most of the sleeve is not in view
     ref = refine_box(frame.depth_m, box, loc)
-    if ref.box.touches_border(intr.width_px, intr.height_px, BORDER_MARGIN_PX):
+    if not ref.refined or ref.box.touches_border(intr.width_px, intr.height_px, BORDER_MARGIN_PX):
+        return None
+    if box.touches_border(intr.width_px, intr.height_px, BORDER_MARGIN_PX) and ends_in_missing_depth(
+            frame.depth_m, ref.box, loc.min_depth_m, loc.max_depth_m):
         return None
     dist = sleeve_distance(frame.depth_m, ref.box, intr, loc)
     if dist is None:
