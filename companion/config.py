@@ -48,8 +48,9 @@ def _f(default: Any, lo: float | None = None, hi: float | None = None, choices: 
 
 @dataclass(frozen=True)
 class CameraConfig:
-    source: str = _f("synthetic", choices=("realsense", "bag", "mcap", "synthetic"),
-                     doc="frame source: live D455, RealSense recording, MCAP recording or the synthetic D455")
+    source: str = _f("realsense", choices=("realsense", "bag", "mcap", "synthetic"),
+                     doc="frame source: live D455, RealSense recording, MCAP recording or the synthetic D455 "
+                     "(a bench only: it renders a sleeve; name it explicitly)")
     path: str | None = _f(None, doc="recording path for source bag / mcap")
     serial: str | None = _f(None, doc="RealSense serial number (None: first device)")
     scenario: str = _f("paper-table5", doc="scenario name or file for the synthetic camera")

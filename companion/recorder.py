@@ -1,7 +1,9 @@
 """Flight recorder: frames, vehicle states, detections, estimates, guidance ticks and setpoints to one MCAP.
 
 Writing (compression, disk) happens in a dedicated thread fed by a bounded queue, so the event loop and the
-setpoint stream never wait for the disk; when the queue is full, the record is dropped and counted.
+setpoint stream never wait for the disk; when the queue is full, the record is dropped and counted. Frames
+(2.4 MB each at 848x480) have their own, smaller bound (``max_frames_queued``): a disk slower than the
+camera costs frames, not hundreds of MB of memory and a close that outlasts systemd's stop timeout.
 
 Topics (JSON messages unless noted):
 - camera frames on the configured ROS 2 topics (``sensor_msgs/msg/Image`` + ``CameraInfo``), the frames
@@ -41,7 +43,7 @@ _STOP = object()
 
 
 class FlightRecorder:
-    def __init__(self, path: str | Path, cfg: Config, *, queue_size: int = 256) -> None:
+    def __init__(self, path: str | Path, cfg: Config, *, queue_size: int = 256, max_frames_queued: int = 8) -> None:
         self._writer = McapWriter(path)  # raises RecordingError (one line) if it cannot be created
         self._writer.add_metadata("companion", {"source": cfg.camera.source, "scenario": cfg.camera.scenario,
                                                 "config": json.dumps(config_to_dict(cfg))})
@@ -52,6 +54,7 @@ class FlightRecorder:
         self._compress = "png" if cfg.record.compress_color else None
         self._decimation = cfg.record.frame_decimation
         self._queue: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
+        self._frame_slots = threading.BoundedSemaphore(max_frames_queued)  # frames queued, not yet written
         self.dropped = 0
         self.frames_seen = 0
         self._error: BaseException | None = None
@@ -62,18 +65,26 @@ class FlightRecorder:
     def path(self) -> Path:
         return self._writer.path
 
-    def _put(self, item: Any) -> None:
+    def _put(self, item: Any) -> bool:
         try:
             self._queue.put_nowait(item)
         except queue.Full:
             self.dropped += 1
+            return False
+        return True
 
     def frame(self, frame: RGBDFrame) -> bool:
-        """Queue a processed frame (decimated). True when it will be written."""
+        """Queue a processed frame (decimated). True when it will be written (False: decimated, or dropped
+        and counted because ``max_frames_queued`` frames wait for the disk already)."""
         self.frames_seen += 1
         if (self.frames_seen - 1) % self._decimation:
             return False
-        self._put(("frame", frame))
+        if not self._frame_slots.acquire(blocking=False):
+            self.dropped += 1
+            return False
+        if not self._put(("frame", frame)):
+            self._frame_slots.release()
+            return False
         return True
 
     def json(self, topic: str, schema_name: str, message: Any, t_ns: int) -> None:
@@ -86,7 +97,10 @@ class FlightRecorder:
                 return
             try:
                 if item[0] == "frame":
-                    self._writer.write_frame(item[1], self._topics, compress_color=self._compress)
+                    try:
+                        self._writer.write_frame(item[1], self._topics, compress_color=self._compress)
+                    finally:
+                        self._frame_slots.release()
                 else:
                     _, topic, schema, msg, t_ns = item
                     self._writer.write_json(topic, schema, msg, t_ns)

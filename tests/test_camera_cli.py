@@ -264,7 +264,9 @@ def test_record_from_a_truncated_mcap_keeps_what_was_read_and_fails(
     assert 0 < n < 10
 
 
-def test_ctrl_c_ends_an_open_ended_recording_with_a_complete_file(tmp_path: Path) -> None:
+@pytest.mark.parametrize("sig_name", ["SIGINT", "SIGTERM", "SIGHUP"])
+def test_ctrl_c_ends_an_open_ended_recording_with_a_complete_file(tmp_path: Path, sig_name: str) -> None:
+    """Ctrl-C, and a kill or a dropped SSH session too (SIGTERM, SIGHUP used to leave only OUT.partial)."""
     import signal
     import subprocess
     import sys
@@ -284,7 +286,7 @@ def test_ctrl_c_ends_an_open_ended_recording_with_a_complete_file(tmp_path: Path
         while not partial.exists() and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(0.6)  # a few frames at 10 fps
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(getattr(signal, sig_name))
         stdout, stderr = proc.communicate(timeout=20)
     finally:
         proc.kill()
@@ -292,3 +294,22 @@ def test_ctrl_c_ends_an_open_ended_recording_with_a_complete_file(tmp_path: Path
     assert "frames 96x64" in stdout
     assert out.exists() and not (tmp_path / "live.mcap.partial").exists()
     assert len(list(McapSource(out).frames_sync())) >= 1
+
+
+def test_depth_in_another_frame_than_colour_is_refused_as_not_aligned(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The unaligned depth topic at the colour resolution passed the size check and was read as aligned: the
+    sleeve's depth came from the wrong pixels."""
+    f = make_frames(1)[0]
+    p = _frame_file(tmp_path / "unaligned.mcap",
+                    ros_msgs.image_msg(f.color_bgr, "rgb8", 0, "camera_color_optical_frame"),
+                    ros_msgs.image_msg(f.depth_m, "32FC1", 0, "camera_depth_optical_frame"),
+                    ros_msgs.camera_info_msg(f.intrinsics, 0, "camera_color_optical_frame"))
+    assert main(["replay", str(p)]) == 2
+    line = one_error_line(capsys)
+    assert "not aligned to colour" in line and "camera_depth_optical_frame" in line and str(p) in line
+    same = _frame_file(tmp_path / "aligned.mcap",
+                       ros_msgs.image_msg(f.color_bgr, "rgb8", 0, "camera_color_optical_frame"),
+                       ros_msgs.image_msg(f.depth_m, "32FC1", 0, "camera_color_optical_frame"),
+                       ros_msgs.camera_info_msg(f.intrinsics, 0, "camera_color_optical_frame"))
+    assert len(list(McapSource(same).frames_sync())) == 1

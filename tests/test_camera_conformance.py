@@ -70,7 +70,7 @@ def _realsense(tmp: Path) -> BaseSource:
 
 
 def _registry_synthetic(tmp: Path) -> BaseSource:
-    return open_source(CameraConfig(width_px=64, height_px=48), paced=False)
+    return open_source(CameraConfig(source="synthetic", width_px=64, height_px=48), paced=False)
 
 
 SOURCES: dict[str, Factory] = {

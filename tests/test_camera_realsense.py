@@ -125,7 +125,8 @@ def test_live_camera_absent_is_a_clear_camera_error_at_once() -> None:
         read_all(RealSenseSource(serial="123456789012"))
 
 
-def test_live_frames_are_back_dated_to_their_global_timestamp_and_nothing_else() -> None:
+def test_live_frames_are_back_dated_to_their_global_timestamp_and_too_old_ones_dropped() -> None:
+    """A frame 0.5-5 s old used to be stamped "now" and placed with the vehicle pose of now."""
     from companion.camera.realsense import MAX_BACKDATE_S, live_capture_ns
 
     mono, wall = 5_000_000_000, 1_700_000_000_000_000_000
@@ -135,7 +136,9 @@ def test_live_frames_are_back_dated_to_their_global_timestamp_and_nothing_else()
     future_ms = (wall + 5_000_000) / 1e6
     assert live_capture_ns(mono, wall, future_ms, True) == mono  # a clock step: not trusted
     ancient_ms = (wall - round((MAX_BACKDATE_S + 0.1) * 1e9)) / 1e6
-    assert live_capture_ns(mono, wall, ancient_ms, True) == mono
+    assert live_capture_ns(mono, wall, ancient_ms, True) is None  # dropped: frames go stale, guidance holds
+    assert live_capture_ns(mono, wall, (wall - 5_000_000_000) / 1e6, True) is None
+    assert live_capture_ns(mono, wall, ancient_ms, False) == mono  # no global stamp: nothing to judge by
 
 
 def test_a_pipeline_that_will_not_stop_does_not_hold_up_closing(caplog: pytest.LogCaptureFixture) -> None:

@@ -22,7 +22,8 @@ from companion.config import CameraConfig
 from companion.domain import CameraIntrinsics, RGBDFrame
 from companion.errors import CameraError, ConfigError, RecordingError
 
-__all__ = ["SOURCE_KINDS", "BaseSource", "FrameSource", "PoseProvider", "open_recording", "open_source"]
+__all__ = ["SOURCE_KINDS", "BaseSource", "FrameSource", "PacedRecording", "PlayedFlag", "PoseProvider",
+           "open_recording", "open_source"]
 
 S = TypeVar("S", bound="BaseSource")
 SOURCE_KINDS = ("synthetic", "mcap", "bag", "realsense")
@@ -111,6 +112,50 @@ class BaseSource:
     async def __aexit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                         tb: TracebackType | None) -> None:
         await self.close()
+
+
+class PlayedFlag:
+    """Shared by the sources a factory makes for one recording: set once a frame of it was delivered."""
+
+    def __init__(self) -> None:
+        self.played = False
+
+
+class PacedRecording(BaseSource):
+    """A recording played as a camera: its frames at the pace of their stamps (``rate`` 1.0: as recorded),
+    and only once per ``flag``: once a frame was delivered, a later iteration (a restart after the end or
+    after an error) ends at once, since a recording started again, its frames stamped on arrival, would
+    look live."""
+
+    def __init__(self, inner: BaseSource, rate: float = 1.0, flag: PlayedFlag | None = None) -> None:
+        super().__init__()
+        if not rate > 0:
+            raise ValueError(f"rate must be positive, got {rate}")
+        self.inner, self.rate = inner, rate
+        self.flag = flag or PlayedFlag()
+
+    async def _open(self) -> CameraIntrinsics:
+        await self.inner.open()
+        return self.inner.intrinsics
+
+    async def _close(self) -> None:
+        await self.inner.close()
+
+    async def _frames(self) -> AsyncIterator[RGBDFrame]:
+        import asyncio
+
+        if self.flag.played:
+            return
+        loop = asyncio.get_running_loop()
+        t0: tuple[float, int] | None = None
+        async for frame in self.inner:
+            if t0 is None:
+                t0 = (loop.time(), frame.t_ns)
+            delay = t0[0] + (frame.t_ns - t0[1]) * 1e-9 / self.rate - loop.time()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            self.flag.played = True
+            yield frame
 
 
 PoseProvider = Callable[[], tuple[tuple[float, float, float], tuple[float, float, float, float]]]

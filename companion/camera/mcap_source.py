@@ -287,6 +287,12 @@ def _resolve_topics(path: Path, topics: FrameTopics, present: dict[str, str]) ->
     return _Resolved(color, cs == ros_msgs.COMPRESSED_IMAGE, topics.depth, topics.info)
 
 
+def _frame_id(msg: Any) -> str:
+    """A decoded message's ``header.frame_id`` ("" where it has none)."""
+    fid = getattr(getattr(msg, "header", None), "frame_id", "")
+    return fid if isinstance(fid, str) else ""
+
+
 class McapSource(BaseSource):
     """Frames from an MCAP file. ``rate``: None = as fast as read; 1.0 = the recording's own pace."""
 
@@ -344,6 +350,12 @@ class McapSource(BaseSource):
         color = self._color(cmsg, r)
         depth = ros_msgs.depth_from_image(dmsg, f"{self.path}: topic {r.depth}")
         t_ns = ros_msgs.stamp_ns(cmsg, f"{self.path}: topic {r.color}")
+        c_id, d_id = _frame_id(cmsg), _frame_id(dmsg)
+        if c_id and d_id and c_id != d_id:  # aligned depth carries the colour camera's frame
+            raise RecordingError(
+                f"{self.path}: depth ({r.depth}) is in frame {d_id!r}, colour ({r.color}) in {c_id!r}: the depth "
+                "is not aligned to colour (record the aligned depth topic, e.g. "
+                "/camera/camera/aligned_depth_to_color/image_raw)")
         ch, cw = color.shape[:2]
         dh, dw = depth.shape
         if (cw, ch) != (dw, dh) or (cw, ch) != (info.width_px, info.height_px):

@@ -33,22 +33,27 @@ from companion.errors import CameraError, FrameTimeoutError, RecordingError, fir
 __all__ = ["RECORDING_SUFFIXES", "RealSenseSource", "import_pyrealsense2", "live_capture_ns"]
 
 CLOSE_TIMEOUT_S = 2.0  # longest wait for pipeline.stop() when closing
-MAX_BACKDATE_S = 0.5  # a frame timestamp further in the past than this (or in the future) is not trusted
+MAX_BACKDATE_S = 0.5  # a live frame older than this by its global timestamp is dropped
 
 
-def live_capture_ns(mono_now_ns: int, wall_now_ns: int, frame_ts_ms: float, global_domain: bool) -> int:
-    """A live frame's capture time on the monotonic clock.
+def live_capture_ns(mono_now_ns: int, wall_now_ns: int, frame_ts_ms: float, global_domain: bool) -> int | None:
+    """A live frame's capture time on the monotonic clock, or None for a frame too old to use.
 
     ``frame_ts_ms`` in librealsense's global time domain is on the host's wall clock: the frame was taken
-    ``wall_now - frame_ts`` ago. Other domains (hardware clock, no metadata) and implausible ages (negative,
-    or over ``MAX_BACKDATE_S``, e.g. a wall-clock step) give the arrival time ``mono_now_ns``.
+    ``wall_now - frame_ts`` ago. Other domains (hardware clock, no metadata) and a negative age (a frame
+    from the future: a wall-clock step) give the arrival time ``mono_now_ns``. A frame older than
+    ``MAX_BACKDATE_S`` (a backlog, a stalled driver; or a wall-clock step forward, until librealsense's
+    clock mapping follows it) is None: stamped "now" it would be placed with a vehicle pose that is not
+    the one it was taken from; dropped, frames go stale and guidance holds.
     """
     if not global_domain:
         return mono_now_ns
     age_ns = wall_now_ns - round(frame_ts_ms * 1e6)
-    if 0 <= age_ns <= MAX_BACKDATE_S * 1e9:
+    if age_ns < 0:
+        return mono_now_ns
+    if age_ns <= MAX_BACKDATE_S * 1e9:
         return mono_now_ns - age_ns
-    return mono_now_ns
+    return None
 
 log = logging.getLogger(__name__)
 RECORDING_SUFFIXES = (".bag", ".db3")
@@ -84,6 +89,7 @@ class RealSenseSource(BaseSource):
         self._emitted_key: tuple[int, float] | None = None
         self._pending: tuple[Any, tuple[int, float], float] | None = None  # (frameset, key, |dt| ms)
         self._match_ms = 0.25 * 1000.0 / max(1, self.fps)
+        self.stale_dropped = 0  # live frames dropped as too old (``live_capture_ns``)
 
     @staticmethod
     def from_config(cfg: CameraConfig, path: str | Path | None = None) -> RealSenseSource:
@@ -204,18 +210,36 @@ class RealSenseSource(BaseSource):
                 raise CameraError(f"{self.description}: frame wait failed: {err}") from err
             if ok:
                 chosen = self._choose(frames)
-                if chosen is not None:
-                    return self._aligned_frame(chosen, seq)
+                t_ns = None if chosen is None else self._capture_ns(chosen)
+                if chosen is not None and t_ns is not None:
+                    return self._aligned_frame(chosen, seq, t_ns)
             elif self._ended():
                 if self._pending is not None:
                     chosen, self._pending = self._pending[0], None
-                    return self._aligned_frame(chosen, seq)
+                    return self._aligned_frame(chosen, seq, self._capture_ns(chosen))
                 return None
             if time.monotonic() >= deadline:
                 if self._ended():
                     continue  # hand out the pending frame, then end
                 raise FrameTimeoutError(f"{self.description}: no colour+depth frame within "
                                         f"{self.frame_timeout_s:g} s (camera.frame_timeout_s)")
+
+    def _capture_ns(self, frames: Any) -> int | None:
+        """The frameset's time: in playback its recorded stamp; live ``live_capture_ns``, None (dropped,
+        logged: the first, then every 100th) for a frame too old to use."""
+        color = frames.get_color_frame()
+        if self._playback is not None:
+            return round(color.get_timestamp() * 1e6)
+        global_domain = color.get_frame_timestamp_domain() == self._rs.timestamp_domain.global_time
+        wall_ns = time.time_ns()
+        t_ns = live_capture_ns(time.monotonic_ns(), wall_ns, float(color.get_timestamp()), global_domain)
+        if t_ns is None:
+            self.stale_dropped += 1
+            if self.stale_dropped % 100 == 1:
+                log.warning("%s: a frame %.2f s old by its timestamp dropped (over %g s; %d so far)",
+                            self.description, wall_ns / 1e9 - float(color.get_timestamp()) / 1e3,
+                            MAX_BACKDATE_S, self.stale_dropped)
+        return t_ns
 
     def _choose(self, frames: Any) -> Any:
         """The frameset to emit now (or None), given a new one from the pipeline."""
@@ -245,14 +269,16 @@ class RealSenseSource(BaseSource):
             return pending[0]
         return None
 
-    def _aligned_frame(self, frames: Any, seq: int) -> RGBDFrame:
+    def _aligned_frame(self, frames: Any, seq: int, t_ns: int | None) -> RGBDFrame:
         aligned = self._align.process(frames)
         color, depth = aligned.get_color_frame(), aligned.get_depth_frame()
         if not color or not depth:
             raise CameraError(f"{self.description}: alignment lost the colour or depth image")
-        return self._to_frame(self._rs, color, depth, seq)
+        if t_ns is None:  # (a pending playback frame always has its stamp)
+            raise CameraError(f"{self.description}: a frame without a usable timestamp")
+        return self._to_frame(self._rs, color, depth, seq, t_ns)
 
-    def _to_frame(self, rs: Any, color: Any, depth: Any, seq: int) -> RGBDFrame:
+    def _to_frame(self, rs: Any, color: Any, depth: Any, seq: int, t_ns: int) -> RGBDFrame:
         K = self.intrinsics
         c = np.asanyarray(color.get_data())
         fmt = color.get_profile().format()
@@ -275,11 +301,6 @@ class RealSenseSource(BaseSource):
             raise CameraError(f"{self.description}: aligned depth {d.shape[1]}x{d.shape[0]} does not match "
                               f"colour {bgr.shape[1]}x{bgr.shape[0]} / intrinsics {K.width_px}x{K.height_px}")
         depth_m = d.astype(np.float32) * np.float32(self.depth_scale_m or 0.001)
-        if self._playback is not None:
-            t_ns = round(color.get_timestamp() * 1e6)
-        else:
-            global_domain = color.get_frame_timestamp_domain() == rs.timestamp_domain.global_time
-            t_ns = live_capture_ns(time.monotonic_ns(), time.time_ns(), float(color.get_timestamp()), global_domain)
         return RGBDFrame(bgr, depth_m.astype(np.float32, copy=False), K, int(t_ns), seq)
 
     async def _frames(self) -> AsyncIterator[RGBDFrame]:

@@ -1,9 +1,9 @@
 """``companion record OUT.mcap``: record RGB-D frames from any source (synthetic, MCAP, RealSense) to MCAP.
 
 Stops after ``--frames`` N written frames, ``--duration`` S seconds of recording time (frame stamps), at
-the end of a recording, or on Ctrl-C; the file is complete in every case (written to OUT.partial, renamed
-on close). The synthetic camera standalone hovers at the start pose of the scenario's first run; it renders
-as fast as it can when a limit is given, in real time otherwise.
+the end of a recording, or on Ctrl-C (or SIGTERM, SIGHUP); the file is complete in every case (written to
+OUT.partial, renamed on close). The synthetic camera standalone hovers at the start pose of the scenario's
+first run; it renders as fast as it can when a limit is given, in real time otherwise.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import argparse
 import asyncio
 import dataclasses
 import math
+import signal
 import time
 from contextlib import aclosing
 from pathlib import Path
@@ -90,6 +91,18 @@ async def _record(src: Any, out: Path, topics: FrameTopics, *, frames: int | Non
     first_t = last_t = 0
     shape = "-"
     writer: McapWriter | None = None
+    # a kill (SIGTERM) or a dropped SSH session (SIGHUP) ends the recording as Ctrl-C does: complete file
+    loop, task = asyncio.get_running_loop(), asyncio.current_task()
+    stop_signals = (signal.SIGTERM, signal.SIGHUP)
+    signalled: list[str] = []
+
+    def stop(sig: signal.Signals) -> None:
+        signalled.append(sig.name)
+        if task is not None:
+            task.cancel()
+
+    for sig in stop_signals:
+        loop.add_signal_handler(sig, stop, sig)
     try:
         async with src:
             shape = f"{src.intrinsics.width_px}x{src.intrinsics.height_px}"
@@ -114,6 +127,8 @@ async def _record(src: Any, out: Path, topics: FrameTopics, *, frames: int | Non
         # Ctrl-C (asyncio.run cancels this task): the normal end of an open-ended recording. The writer
         # has finished the file on the way out; report it like any other end.
         if n == 0:
+            if signalled:  # not Ctrl-C (that one asyncio.run turns into KeyboardInterrupt): say so, exit non-zero
+                raise CompanionError(f"{signalled[0]} before the first frame: {out} not written") from None
             raise
     except CompanionError as err:
         # the source failed part way: the writer finished a shorter recording; the one error line says so
@@ -121,4 +136,7 @@ async def _record(src: Any, out: Path, topics: FrameTopics, *, frames: int | Non
             cls = RecordingError if isinstance(err, RecordingError) else CompanionError
             raise cls(f"{err} ({out} keeps the {n} frames before it)") from err
         raise
+    finally:
+        for sig in stop_signals:
+            loop.remove_signal_handler(sig)
     return n, first_t, last_t, shape

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.config import DEFAULT_CONFIG_PATH, Config, load_config
-from companion.errors import RecordingError
+from companion.errors import CameraError, RecordingError
 
 log = logging.getLogger("companion.run")
 
@@ -112,10 +112,23 @@ def _run_to_the_end(main_coro: Any) -> int:
 def make_source_factory(cfg: Config, link: Any) -> Any:
     """The camera source per ``camera.source``; the synthetic camera renders its scenario's scene from the pose
     the vehicle reports over MAVLink (the scenario's start pose until one arrives)."""
-    from companion.camera.base import open_source
+    from companion.camera.base import PacedRecording, PlayedFlag, open_source
 
+    if cfg.camera.source in ("mcap", "bag"):
+        # at the recording's pace, and once: the daemon restarts a camera that ended, and a recording
+        # started again (its frames stamped on arrival) would look live; ended, frames go stale, guidance holds
+        flag = PlayedFlag()
+
+        def recording() -> Any:
+            if flag.played:
+                raise CameraError(f"{cfg.camera.path}: the recording has ended (it plays once)")
+            return PacedRecording(open_source(cfg.camera), flag=flag)
+
+        return recording
     if cfg.camera.source != "synthetic":
         return lambda: open_source(cfg.camera)
+    log.warning("camera: synthetic: frames are rendered from the scenario %s, not seen (a bench set-up)",
+                cfg.camera.scenario)
 
     from companion.camera.synthetic import SyntheticSource, intrinsics_from_config
     from companion.sim.camera_faults import stalling_factory

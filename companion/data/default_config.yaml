@@ -1,7 +1,7 @@
 # companion default configuration (mirrors the built-in defaults; a test keeps them equal).
 # Deployed at /etc/companion/config.yaml; every key is optional.
 camera:
-  source: synthetic
+  source: realsense
   path: null
   serial: null
   scenario: paper-table5
