@@ -148,3 +148,18 @@ def test_the_letterbox_maps_pixel_centres_the_way_opencv_resizes_the_image() -> 
     assert lb.to_image(x_in, y_in) == pytest.approx((x_img, y_img), abs=0.08)
     # without the half pixel the centre would be this far off, in input pixels
     assert abs(x_img * lb.scale + lb.pad_x - x_in) > 0.3
+
+
+def test_a_candidate_without_size_does_not_suppress_its_valid_twin() -> None:
+    """The head's side distances can sum below zero: a top-scoring box with h -4 overlapped its h +4 twin
+    with IoU 1 in NMS (|area|), suppressed it, and was then dropped itself: the sleeve was lost."""
+    from companion.infer.decode import letterbox_params
+
+    raw = np.zeros((1, 6, 3), np.float32)
+    raw[0, :, 0] = [320, 192, 60, -4, 0.90, 0.3]
+    raw[0, :, 1] = [320, 192, 60, 4, 0.80, 0.3]
+    raw[0, :, 2] = [100, 100, 0, 5, 0.95, 0.0]  # zero length
+    d = decode_obb(raw, 1, 0, 0.35)
+    assert d.shape[0] == 1 and d[0, 3] == pytest.approx(4.0)
+    boxes = to_oriented_boxes(rotated_nms(d, 0.5, 20), letterbox_params(848, 480, 640, 384))
+    assert len(boxes) == 1 and boxes[0].score == pytest.approx(0.8)

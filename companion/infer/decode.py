@@ -104,8 +104,11 @@ def decode_obb(
     if out.ndim != 2 or out.shape[0] != 4 + num_classes + 1:
         raise ValueError(f"expected (1, {4 + num_classes + 1}, N), got {np.asarray(raw).shape}")
     scores = out[4 + class_id].astype(np.float64)
-    # a candidate with a non-finite box or angle (an overflowing model) is no detection
-    finite = np.isfinite(out[[0, 1, 2, 3, 4 + num_classes]].astype(np.float64)).all(axis=0)
+    # a candidate with a non-finite box or angle (an overflowing model) is no detection, nor is one with no
+    # size (the head's side distances can sum below zero): it would take part in NMS (IoU uses |area|) and
+    # suppress its valid twin before being dropped
+    box = out[[0, 1, 2, 3, 4 + num_classes]].astype(np.float64)
+    finite = np.isfinite(box).all(axis=0) & (box[2] > 0) & (box[3] > 0)
     keep = np.nonzero((scores >= score_threshold) & finite)[0]
     if keep.size == 0:
         return np.zeros((0, 6), dtype=np.float64)
