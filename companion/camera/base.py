@@ -23,7 +23,7 @@ from companion.domain import CameraIntrinsics, RGBDFrame
 from companion.errors import CameraError, ConfigError, RecordingError
 
 __all__ = ["SOURCE_KINDS", "BaseSource", "FrameSource", "PacedRecording", "PlayedFlag", "PoseProvider",
-           "open_recording", "open_source"]
+           "WrappedSource", "open_recording", "open_source"]
 
 S = TypeVar("S", bound="BaseSource")
 SOURCE_KINDS = ("synthetic", "mcap", "bag", "realsense")
@@ -121,18 +121,12 @@ class PlayedFlag:
         self.played = False
 
 
-class PacedRecording(BaseSource):
-    """A recording played as a camera: its frames at the pace of their stamps (``rate`` 1.0: as recorded),
-    and only once per ``flag``: once a frame was delivered, a later iteration (a restart after the end or
-    after an error) ends at once, since a recording started again, its frames stamped on arrival, would
-    look live."""
+class WrappedSource(BaseSource):
+    """A source around another one (``inner``), opened and closed with it; subclasses change ``_frames``."""
 
-    def __init__(self, inner: BaseSource, rate: float = 1.0, flag: PlayedFlag | None = None) -> None:
+    def __init__(self, inner: BaseSource) -> None:
         super().__init__()
-        if not rate > 0:
-            raise ValueError(f"rate must be positive, got {rate}")
-        self.inner, self.rate = inner, rate
-        self.flag = flag or PlayedFlag()
+        self.inner = inner
 
     async def _open(self) -> CameraIntrinsics:
         await self.inner.open()
@@ -140,6 +134,20 @@ class PacedRecording(BaseSource):
 
     async def _close(self) -> None:
         await self.inner.close()
+
+
+class PacedRecording(WrappedSource):
+    """A recording played as a camera: its frames at the pace of their stamps (``rate`` 1.0: as recorded),
+    and only once per ``flag``: once a frame was delivered, a later iteration (a restart after the end or
+    after an error) ends at once, since a recording started again, its frames stamped on arrival, would
+    look live."""
+
+    def __init__(self, inner: BaseSource, rate: float = 1.0, flag: PlayedFlag | None = None) -> None:
+        super().__init__(inner)
+        if not rate > 0:
+            raise ValueError(f"rate must be positive, got {rate}")
+        self.rate = rate
+        self.flag = flag or PlayedFlag()
 
     async def _frames(self) -> AsyncIterator[RGBDFrame]:
         import asyncio

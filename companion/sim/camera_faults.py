@@ -6,28 +6,20 @@ import asyncio
 import time
 from collections.abc import AsyncIterator, Callable
 
-from companion.camera.base import BaseSource
-from companion.domain import CameraIntrinsics, RGBDFrame
+from companion.camera.base import BaseSource, WrappedSource
+from companion.domain import RGBDFrame
 
 __all__ = ["StallingSource", "stalling_factory"]
 
 
-class StallingSource(BaseSource):
+class StallingSource(WrappedSource):
     """Wraps a source; it delivers nothing between ``stall_start`` and ``stall_end`` (monotonic seconds), as a
     camera whose USB link hangs. The window is absolute, so reconnecting does not end the stall early."""
 
     def __init__(self, inner: BaseSource, stall_start: float, stall_end: float) -> None:
-        super().__init__()
-        self.inner = inner
+        super().__init__(inner)
         self.stall_start = stall_start
         self.stall_end = stall_end
-
-    async def _open(self) -> CameraIntrinsics:
-        await self.inner.open()
-        return self.inner.intrinsics
-
-    async def _close(self) -> None:
-        await self.inner.close()
 
     async def _frames(self) -> AsyncIterator[RGBDFrame]:
         async for frame in self.inner:
