@@ -135,7 +135,10 @@ class GuidanceConfig:
     target_lost_hold_s: float = _f(1.0, 0.0, 60.0, doc="hold this long after the target is lost")
     target_lost_abort_s: float = _f(5.0, 0.1, 600.0, doc="abort after the target is lost this long")
     frame_stale_s: float = _f(0.5, 0.05, 60.0)
-    link_timeout_s: float = _f(1.5, 0.1, 60.0)
+    link_timeout_s: float = _f(1.5, 0.1, 60.0, doc="the autopilot link is lost after this long without a vehicle "
+                               "position")
+    heartbeat_timeout_s: float = _f(2.5, 0.2, 60.0, doc="... or without a HEARTBEAT (PX4 sends 1 Hz: more than 2 "
+                                    "periods, so one lost heartbeat does not abort an approach)")
     min_clearance_m: float = _f(0.9, 0.1, 10.0, doc="envelope: never below this height above the sleeve")
     max_radius_m: float = _f(10.0, 0.5, 200.0, doc="envelope: never beyond this from the arming pose")
     max_step_m: float = _f(0.25, 0.01, 5.0, doc="envelope: largest setpoint move per tick (the envelope also caps it "
@@ -158,7 +161,8 @@ class MavlinkConfig:
     autopilot_component_id: int = _f(1, 0, 255)
     gcs_system_ids: tuple[int, ...] = _f((255,), doc="ground stations allowed to arm and abort the approach")
     signing_key_file: str | None = _f(None, doc="32-byte MAVLink 2 signing key (file mode 0600)")
-    heartbeat_timeout_s: float = _f(1.5, 0.2, 60.0)
+    heartbeat_timeout_s: float = _f(2.5, 0.2, 60.0, doc="the link counts as disconnected after this long "
+                                    "without a HEARTBEAT from the autopilot (more than 2 of PX4's periods)")
     baud: int = _f(921600, 1200, 12000000)
 
 
@@ -360,10 +364,11 @@ def _cross_check(cfg: Config, where: str) -> None:
                           f"got {g.hand_back_timeout_s:g}")
     m = cfg.mavlink
     for name, value in (("mavlink.heartbeat_timeout_s", m.heartbeat_timeout_s),
-                        ("guidance.link_timeout_s", g.link_timeout_s)):
-        if value <= PX4_HEARTBEAT_PERIOD_S:  # shorter: the link "times out" between two of PX4's heartbeats
-            raise ConfigError(f"{where}: {name}: expected more than PX4's heartbeat period "
-                              f"({PX4_HEARTBEAT_PERIOD_S:g} s), got {value:g}")
+                        ("guidance.heartbeat_timeout_s", g.heartbeat_timeout_s)):
+        if value <= 2 * PX4_HEARTBEAT_PERIOD_S:  # shorter: one lost heartbeat of PX4's would end an approach
+            raise ConfigError(f"{where}: {name}: expected more than twice PX4's heartbeat period "
+                              f"({PX4_HEARTBEAT_PERIOD_S:g} s), so that one lost heartbeat is ridden out, "
+                              f"got {value:g}")
     period_s = 1.0 / cfg.camera.fps
     for name, value in (("camera.frame_timeout_s", cfg.camera.frame_timeout_s),
                         ("guidance.frame_stale_s", g.frame_stale_s)):

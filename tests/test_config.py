@@ -51,8 +51,8 @@ def test_empty_file_gives_the_defaults(tmp_path: Path):
         ({"guidance": []}, "guidance: expected a mapping"),
         ([1, 2], "expected a mapping at the top level"),
         # values the daemon could not fly with
-        ({"mavlink": {"heartbeat_timeout_s": 0.5}}, "mavlink.heartbeat_timeout_s: expected more than PX4's heartbeat"),
-        ({"guidance": {"link_timeout_s": 1.0}}, "guidance.link_timeout_s: expected more than PX4's heartbeat"),
+        ({"mavlink": {"heartbeat_timeout_s": 1.5}}, "mavlink.heartbeat_timeout_s: expected more than twice"),
+        ({"guidance": {"heartbeat_timeout_s": 1.5}}, "guidance.heartbeat_timeout_s: expected more than twice"),
         ({"camera": {"fps": 5, "frame_timeout_s": 0.2}}, "camera.frame_timeout_s: expected more than one frame period"),
         ({"camera": {"fps": 10}, "guidance": {"frame_stale_s": 0.1}}, "guidance.frame_stale_s: expected more than one"),
         ({"mavlink": {"component_id": 1}}, "mavlink.component_id: 1/1 is the autopilot's own address"),

@@ -610,7 +610,7 @@ class LaggingPx4:
         now = self.now
         t_hb = now - (now - 3 * 10**8) % 10**9  # heartbeats at .3 s past each second
         req = self.requested_at
-        shown = OFFBOARD if self.switches and req is not None and t_hb >= req else POSCTL
+        shown = OFFBOARD if self.switches and req is not None and t_hb > req else POSCTL  # sent after it
         accepted = self.ack and self.switches and req is not None and now - req == DT_NS
         out = self.g.tick(TickInputs(command, AutopilotStatus(t_hb, True, shown, 0, "", 2),
                                      VehicleState(now, self.p), None, now, offboard_accepted=accepted), now)
@@ -625,8 +625,11 @@ class LaggingPx4:
         self.tick(OperatorCommand.ARM)
         while self.requested_at is None:
             self.tick()
-        # the request goes out away from a heartbeat, so that the next one is a while off
-        assert (self.requested_at - 3 * 10**8) % 10**9 != 0
+        # the request goes out right after a heartbeat (not over a pilot's switch it cannot have seen yet),
+        # so the next one, the first that can show OFFBOARD, is most of a second off
+        from companion.guidance.state_machine import mode_request_window_s
+
+        assert (self.requested_at - 3 * 10**8) % 10**9 <= mode_request_window_s(CFG) * 1e9
 
 
 def test_an_abort_after_offboard_was_requested_but_before_the_heartbeat_shows_it_still_climbs_and_hands_back(

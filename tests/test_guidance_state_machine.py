@@ -86,7 +86,7 @@ EVENTS: dict[str, dict[str, object]] = {
     "arm": {"command": OperatorCommand.ARM},
     "arm_on_ground": {"command": OperatorCommand.ARM, "autopilot": ap(landed=1)},
     "operator_abort": {"command": OperatorCommand.ABORT},
-    "link_lost": {"autopilot": ap(now=NOW - round((CFG.link_timeout_s + 0.1) * SEC))},
+    "link_lost": {"autopilot": ap(now=NOW - round((CFG.heartbeat_timeout_s + 0.1) * SEC))},
     "link_disconnected": {"autopilot": ap(connected=False)},
     "vehicle_state_stale": {"vehicle": vehicle(now=NOW - 2 * SEC)},
     "left_offboard": {"autopilot": ap(mode=POSCTL)},
@@ -196,7 +196,7 @@ def test_an_abort_before_offboard_was_reached_goes_to_idle_not_abort(state: Appr
         ({"autopilot": ap(landed=0)}, "not in air"),
         ({"autopilot": None}, "no heartbeat"),
         ({"autopilot": ap(connected=False)}, "lost"),
-        ({"autopilot": ap(now=NOW - 2 * SEC)}, "heartbeat"),
+        ({"autopilot": ap(now=NOW - 3 * SEC)}, "heartbeat"),
         ({"vehicle": None}, "no vehicle position"),
         ({"vehicle": vehicle(p=(math.nan, 0.0, 0.0))}, "not finite"),
         ({"vehicle": VehicleState(NOW, ARM_P, (0.4, 0.0, 0.31))}, "moving at 0.51 m/s"),
@@ -217,13 +217,23 @@ def test_arming_is_accepted_when_armed_in_air_and_linked() -> None:
 
 
 def test_the_link_is_lost_only_once_the_heartbeat_is_strictly_older_than_the_timeout() -> None:
-    limit = round(CFG.link_timeout_s * SEC)
+    limit = round(CFG.heartbeat_timeout_s * SEC)
     at = dataclasses.replace(nominal(S.POSITION_ADJUST), autopilot=ap(now=NOW - limit))
     past = dataclasses.replace(at, autopilot=ap(now=NOW - limit - 1))
     assert link_problem(at, NOW, CFG) is None
     assert next_state(S.POSITION_ADJUST, at, NOW, CFG).state is S.POSITION_ADJUST
     assert link_problem(past, NOW, CFG) is not None
     assert next_state(S.POSITION_ADJUST, past, NOW, CFG).state is S.ABORT
+
+
+def test_one_lost_heartbeat_of_px4_does_not_end_an_approach_a_lost_position_stream_does() -> None:
+    """PX4 sends HEARTBEAT at 1 Hz: at the old 1.5 s limit one lost heartbeat (2 s between two) aborted."""
+    one_lost = dataclasses.replace(nominal(S.POSITION_ADJUST), autopilot=ap(now=NOW - 2 * SEC + 10**7))
+    assert link_problem(one_lost, NOW, CFG) is None
+    assert next_state(S.POSITION_ADJUST, one_lost, NOW, CFG).state is S.POSITION_ADJUST
+    positions_gone = dataclasses.replace(nominal(S.POSITION_ADJUST),
+                                         vehicle=vehicle(now=NOW - round((CFG.link_timeout_s + 0.01) * SEC)))
+    assert next_state(S.POSITION_ADJUST, positions_gone, NOW, CFG).state is S.ABORT
 
 
 def test_frames_are_stale_only_once_strictly_older_than_frame_stale_s() -> None:
@@ -474,3 +484,38 @@ def test_offboard_is_never_requested_away_from_the_arming_pose_or_while_moving(
         assert steady
     tr = next_state(S.HOVER_IDENTIFY, inputs, now, CFG)
     assert (tr.state is S.HOVER_IDENTIFY) == steady
+
+
+@settings(max_examples=300, deadline=None)
+@given(hb_age_s=st.floats(0.0, 1.4), mode=st.sampled_from([POSCTL, OFFBOARD, 2, 4]), warm_extra_s=st.floats(0, 3))
+def test_offboard_is_requested_only_right_after_a_heartbeat_that_shows_the_arming_mode(
+        hb_age_s: float, mode: int, warm_extra_s: float) -> None:
+    """PX4 reports its mode at 1 Hz: a pilot's switch made after the last heartbeat is not known yet, and a
+    request then undid it (the approach flew on in OFFBOARD). The request waits for the next heartbeat."""
+    from companion.guidance.state_machine import mode_request_window_s
+
+    now = NOW + round((CFG.offboard_warmup_s + warm_extra_s) * SEC)
+    age_ns = round(hb_age_s * SEC)
+    hb_age_s = age_ns * 1e-9  # the age the function sees
+    inputs = GuidanceInputs(
+        t_state_entered_ns=NOW, autopilot=ap(now=now - age_ns, mode=mode),
+        vehicle=vehicle(now=now), arm_p_ned_m=ARM_P, arm_mode=(POSCTL, 0))
+    asked = should_request_offboard(S.HOVER_IDENTIFY, inputs, now, CFG)
+    assert asked == (hb_age_s <= mode_request_window_s(CFG) and mode == POSCTL)
+
+
+@settings(max_examples=300, deadline=None)
+@given(hb_age_s=st.floats(0.0, 3.0), mode=st.sampled_from([POSCTL, OFFBOARD, 2, 4]), connected=st.booleans())
+def test_the_hand_back_goes_right_after_a_heartbeat_showing_offboard_or_blind_on_a_lost_link(
+        hb_age_s: float, mode: int, connected: bool) -> None:
+    """The AUTO_LOITER request raced a pilot's switch out of OFFBOARD the same way (and overrode it)."""
+    from companion.guidance.state_machine import mode_request_window_s
+
+    top = NOW - round(CFG.abort_hold_s * SEC)
+    age_ns = round(hb_age_s * SEC)
+    hb_age_s = age_ns * 1e-9  # the age the function sees
+    inputs = dataclasses.replace(nominal(S.ABORT), t_abort_top_since_ns=top,
+                                 autopilot=ap(now=NOW - age_ns, mode=mode, connected=connected))
+    asked = should_hand_back(S.ABORT, inputs, NOW, CFG)
+    lost = not connected or hb_age_s > CFG.heartbeat_timeout_s
+    assert asked == (lost or (mode == OFFBOARD and hb_age_s <= mode_request_window_s(CFG)))

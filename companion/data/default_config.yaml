@@ -65,6 +65,7 @@ guidance:
   target_lost_abort_s: 5.0
   frame_stale_s: 0.5
   link_timeout_s: 1.5
+  heartbeat_timeout_s: 2.5
   min_clearance_m: 0.9
   max_radius_m: 10.0
   max_step_m: 0.25
@@ -80,7 +81,7 @@ mavlink:
   autopilot_component_id: 1
   gcs_system_ids: [255]
   signing_key_file: null
-  heartbeat_timeout_s: 1.5
+  heartbeat_timeout_s: 2.5
   baud: 921600
 record: {frame_decimation: 1, compress_color: false}
 log_level: info

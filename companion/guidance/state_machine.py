@@ -8,7 +8,8 @@ to hold (AUTO_LOITER) at the end of an abort, and ``link_problem`` /
 
 Timing rules (all ages are ``now_ns`` minus a timestamp; a limit is exceeded only when strictly passed,
 except the target-lost abort, which fires once the loss has lasted ``target_lost_abort_s``):
-- link lost: heartbeat or vehicle position older than ``link_timeout_s``, or the link marked disconnected;
+- link lost: heartbeat older than ``heartbeat_timeout_s`` (2.5 s: one of PX4's 1 Hz heartbeats may be lost),
+  vehicle position older than ``link_timeout_s``, or the link marked disconnected;
 - target lost: no/non-finite/unconfident estimate, estimate or frames older than ``frame_stale_s``, an
   estimate whose waypoints would lie outside the envelope, or (once the vehicle flies to it) an estimate
   that jumped away from the sleeve being approached (see ``target_problem``);
@@ -139,7 +140,7 @@ def _autopilot_problem(ap: AutopilotStatus | None, now_ns: int, cfg: GuidanceCon
     if not ap.connected:
         return "link to the autopilot lost"
     age = _age_s(now_ns, ap.t_ns)
-    if age > cfg.link_timeout_s:
+    if age > cfg.heartbeat_timeout_s:
         return f"no autopilot heartbeat for {age:.1f} s"
     return None
 
@@ -266,20 +267,43 @@ def drift_problem(inputs: GuidanceInputs, cfg: GuidanceConfig) -> str | None:
     return None
 
 
+def mode_request_window_s(cfg: GuidanceConfig) -> float:
+    """How fresh PX4's last heartbeat must be for a mode request: the mode a pilot picked after it is not
+    known yet (PX4 reports its mode at 1 Hz), and a request sent then would undo the pilot's switch. So
+    requests go right after a heartbeat: within 50 ms of it, or a tick and a half at a slower rate."""
+    return max(0.05, 1.5 / cfg.rate_hz)
+
+
+def _fresh_heartbeat_shows(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig,
+                           mode: tuple[int, int] | None) -> bool:
+    ap = inputs.autopilot
+    return (ap is not None and ap.connected and 0.0 <= _age_s(now_ns, ap.t_ns) <= mode_request_window_s(cfg)
+            and (mode is None or (ap.main_mode, ap.sub_mode) == mode))
+
+
 def should_request_offboard(state: ApproachState, inputs: GuidanceInputs, now_ns: int,
                             cfg: GuidanceConfig) -> bool:
-    """Send DO_SET_MODE(OFFBOARD) now? Once per approach, after ``offboard_warmup_s`` of streaming."""
+    """Send DO_SET_MODE(OFFBOARD) now? Once per approach, after ``offboard_warmup_s`` of streaming, and only
+    right after a heartbeat that still shows the mode the approach was armed in (``mode_request_window_s``)."""
     return (state is ApproachState.HOVER_IDENTIFY and not inputs.offboard_reached
             and inputs.t_offboard_requested_ns is None
             and _age_s(now_ns, inputs.t_state_entered_ns) >= cfg.offboard_warmup_s
-            and link_problem(inputs, now_ns, cfg) is None and drift_problem(inputs, cfg) is None)
+            and link_problem(inputs, now_ns, cfg) is None and drift_problem(inputs, cfg) is None
+            and _fresh_heartbeat_shows(inputs, now_ns, cfg, inputs.arm_mode))
 
 
 def should_hand_back(state: ApproachState, inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> bool:
-    """Ask PX4 to hold (DO_SET_MODE AUTO_LOITER) now? Once per abort, ``abort_hold_s`` after reaching the top."""
+    """Ask PX4 to hold (DO_SET_MODE AUTO_LOITER) now? Once per abort, ``abort_hold_s`` after reaching the top,
+    right after a heartbeat that shows OFFBOARD (``mode_request_window_s``: not over a pilot's fresh switch);
+    with the autopilot link lost, blind (PX4 may still hear us)."""
     top = inputs.t_abort_top_since_ns
-    return (state is ApproachState.ABORT and top is not None and inputs.t_hand_back_requested_ns is None
-            and _age_s(now_ns, top) >= cfg.abort_hold_s)
+    if not (state is ApproachState.ABORT and top is not None and inputs.t_hand_back_requested_ns is None
+            and _age_s(now_ns, top) >= cfg.abort_hold_s):
+        return False
+    ap = inputs.autopilot
+    if _autopilot_problem(ap, now_ns, cfg) is not None:
+        return True
+    return ap is not None and ap.offboard and _fresh_heartbeat_shows(inputs, now_ns, cfg, None)
 
 
 def _maybe_in_offboard(inputs: GuidanceInputs) -> bool:
