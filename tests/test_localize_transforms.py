@@ -276,21 +276,44 @@ def test_a_sleeve_cut_by_the_edge_inside_the_no_depth_band_gives_no_observation(
     assert o is not None and o.refined
 
 
-def test_ends_in_missing_depth_looks_only_past_the_ends_out_to_the_edge() -> None:
-    from companion.localize.transforms import ends_in_missing_depth
+def test_ends_in_missing_depth_judges_each_end_by_the_band_of_the_edge_it_points_to() -> None:
+    from companion.localize.transforms import ends_in_missing_depth, no_depth_bands_px
 
     d = np.full((100, 200), 5.0, np.float32)
     box = OrientedBox(100, 50, 60, 8, 0.0)  # ends at x 70 and 130
+    assert no_depth_bands_px(d, 0.3, 10.0) == (0, 0, 0, 0)
     assert not ends_in_missing_depth(d, box, 0.3, 10.0)
-    d[:, 170:] = 0.0  # 30 of the 69 px past the right end missing: under half
+    d[:, 132:] = 0.0  # a band of 68 columns without depth, its inner edge right past the right end
+    assert no_depth_bands_px(d, 0.3, 10.0) == (0, 0, 68, 0)
+    assert ends_in_missing_depth(d, box, 0.3, 10.0)
+    d[:, 132:140] = 5.0  # the band starts 10 px past the end: the depth shows the sleeve ending
     assert not ends_in_missing_depth(d, box, 0.3, 10.0)
-    d[:, 140:] = 0.0  # 60 of 69 missing
-    assert ends_in_missing_depth(d, box, 0.3, 10.0)
-    d[:, 140:] = 5.0
-    d[:, :60] = np.nan  # the left side: 60 of 69 not finite
-    assert ends_in_missing_depth(d, box, 0.3, 10.0)
     d[:] = 5.0
-    assert not ends_in_missing_depth(d, OrientedBox(100, 50, 200, 8, 0.0), 0.3, 10.0)  # ends at the edges
+    d[:, :69] = np.nan  # a left band (not finite) to one column before the left end
+    assert ends_in_missing_depth(d, box, 0.3, 10.0)
+    # a band beside a sleeve that does not point to it: a vertical sleeve next to the left band
+    assert not ends_in_missing_depth(d, OrientedBox(75, 50, 60, 8, math.pi / 2), 0.3, 10.0)
+    # far or missing ground: only the conductor (along the sleeve) has depth, and it reaches the edges
+    far = np.zeros((100, 200), np.float32)
+    far[48:53, :] = 5.0
+    assert no_depth_bands_px(far, 0.3, 10.0) == (0, 48, 0, 47)
+    assert not ends_in_missing_depth(far, box, 0.3, 10.0)
+    assert ends_in_missing_depth(np.zeros((100, 200), np.float32), box, 0.3, 10.0)  # no depth at all
+
+
+def test_a_whole_sleeve_over_ground_without_depth_is_still_observed() -> None:
+    """Ground beyond max_depth_m (high lines) or without a return: an earlier form of the band check took it
+    for missing depth and rejected every sleeve whose detector box reached the edge."""
+    from companion.domain import RGBDFrame
+
+    intr = CameraIntrinsics.from_hfov(848, 480, 87.0)
+    for ground in (12.0, 0.0):
+        d = _depth_scene(424, 240, length_px=438.0)
+        d[d == 8.0] = ground
+        box = OrientedBox(424, 240, 438 * 1.15, 18, math.pi / 2, 0.9)
+        o = observe(RGBDFrame(np.zeros((480, 848, 3), np.uint8), d, intr, 0, 0), box,
+                    VehicleState(0, (0.0, 0.0, -10.0)), Config())
+        assert o is not None and o.refined, ground
 
 
 def test_a_box_the_depth_does_not_refine_gives_no_observation() -> None:

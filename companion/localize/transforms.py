@@ -42,6 +42,7 @@ __all__ = [
     "camera_to_ned",
     "ends_in_missing_depth",
     "interpolate_vehicle_state",
+    "no_depth_bands_px",
     "normalized_ray",
     "observe",
     "pixel_to_camera",
@@ -127,41 +128,43 @@ def axis_yaw_ned(intrinsics: CameraIntrinsics, box: OrientedBox, centre_cam_m: F
 
 
 BORDER_MARGIN_PX = 2.0  # a box this close to the image edge is taken as cut by it
-MIN_VALID_BEYOND_END = 0.5  # share of valid depth needed between a refined end and the image edge
+
+
+def no_depth_bands_px(depth_m: npt.NDArray[np.floating], min_depth_m: float, max_depth_m: float
+                      ) -> tuple[int, int, int, int] | None:
+    """(left, top, right, bottom): how many image columns / rows next to each edge hold no valid depth at
+    all, the band where aligned depth has no data (the colour camera sees wider than the depth camera);
+    None when no pixel has valid depth."""
+    with np.errstate(invalid="ignore"):
+        valid = (depth_m > min_depth_m) & (depth_m < max_depth_m)
+    cols, rows = np.flatnonzero(valid.any(axis=0)), np.flatnonzero(valid.any(axis=1))
+    if cols.size == 0:
+        return None
+    H, W = depth_m.shape
+    return int(cols[0]), int(rows[0]), int(W - 1 - cols[-1]), int(H - 1 - rows[-1])
 
 
 def ends_in_missing_depth(depth_m: npt.NDArray[np.floating], fine: OrientedBox, min_depth_m: float,
-                          max_depth_m: float) -> bool:
-    """Whether either end of the refined box is followed, out to the image edge along its axis, by mostly
-    missing depth (under ``MIN_VALID_BEYOND_END`` valid on three lines across the middle half of its
-    width): the sleeve may go on there unseen by the depth camera. An end with nothing beyond it (at
-    the edge) is not judged here (``touches_border`` is)."""
+                          max_depth_m: float, margin_px: float = BORDER_MARGIN_PX) -> bool:
+    """Whether an end of the refined box lies at the inner edge of a no-depth band (``no_depth_bands_px``)
+    of the image edge it points to: the sleeve may go on inside the band, unseen by the depth camera, and
+    then its centre and length are those of the part with depth. Only the edge each end points to counts
+    (a sleeve beside a band is not cut by it), and only a band of whole columns / rows without depth (far
+    or missing ground beyond a sleeve leaves its conductor's depth in them)."""
+    bands = no_depth_bands_px(depth_m, min_depth_m, max_depth_m)
+    if bands is None:
+        return True
+    left, top, right, bottom = bands
     H, W = depth_m.shape
     c, s = math.cos(fine.angle_rad), math.sin(fine.angle_rad)
-    n_u, n_v = -s, c  # across the axis
     for sign in (-1.0, 1.0):
-        u0 = fine.cx_px + sign * c * fine.length_px / 2.0
-        v0 = fine.cy_px + sign * s * fine.length_px / 2.0
-        # steps of 1 px from just past the end to the edge
-        t_max = math.inf
-        for p0, d, lim in ((u0, sign * c, W - 1), (v0, sign * s, H - 1)):
-            if d > 1e-9:
-                t_max = min(t_max, (lim - p0) / d)
-            elif d < -1e-9:
-                t_max = min(t_max, -p0 / d)
-        if not math.isfinite(t_max) or t_max < 1.0:
-            continue
-        t = np.arange(1.0, t_max + 1e-9)
-        vals = []
-        for off in (-0.25, 0.0, 0.25):
-            uu = np.rint(u0 + sign * c * t + off * fine.width_px * n_u).astype(np.int64)
-            vv = np.rint(v0 + sign * s * t + off * fine.width_px * n_v).astype(np.int64)
-            ok = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
-            vals.append(np.asarray(depth_m[vv[ok], uu[ok]], dtype=np.float64))
-        d_all = np.concatenate(vals)
-        with np.errstate(invalid="ignore"):
-            valid = np.count_nonzero((d_all > min_depth_m) & (d_all < max_depth_m))
-        if d_all.size and valid < MIN_VALID_BEYOND_END * d_all.size:
+        u = fine.cx_px + sign * c * fine.length_px / 2.0
+        v = fine.cy_px + sign * s * fine.length_px / 2.0
+        du, dv = sign * c, sign * s  # outward along the axis
+        if ((du < -1e-6 and left and u <= left - 0.5 + margin_px)
+                or (du > 1e-6 and right and u >= W - 0.5 - right - margin_px)
+                or (dv < -1e-6 and top and v <= top - 0.5 + margin_px)
+                or (dv > 1e-6 and bottom and v >= H - 0.5 - bottom - margin_px)):
             return True
     return False
 
@@ -171,11 +174,12 @@ def observe(frame: RGBDFrame, box: OrientedBox, vehicle_state: VehicleState, cfg
     """One frame's sleeve observation in local NED from a coarse detector box; None when the sleeve is cut by
     the image edge (the detector's centre outside the image, or the refined box within ``BORDER_MARGIN_PX``
     of the edge: its centre and length would be those of the visible part; or, where the detector's box
-    reaches the edge, a refined end with no depth between it and the edge (``ends_in_missing_depth``):
-    aligned depth has no data in a band along the colour image's edges, so the depth fit of a sleeve cut by
-    the edge can end short of it), when the depth does not refine the box (the depth there does not show a
-    whole sleeve: no estimate rather than one from the detector's box alone), when there is no usable depth
-    at the sleeve, or when its measured size is implausible (outside half / 1.5x the configured ranges).
+    reaches the edge, a refined end at the inner edge of a band without depth along the image edge it
+    points to (``ends_in_missing_depth``): aligned depth has no data in a band along the colour image's
+    edges, so the depth fit of a sleeve cut by the edge can end short of it), when the depth does not
+    refine the box (the depth there does not show a whole sleeve: no estimate rather than one from the
+    detector's box alone), when there is no usable depth at the sleeve, or when its measured size is
+    implausible (outside half / 1.5x the configured ranges).
 
     So a sleeve must fit in the image at the docking height: along the image's short axis (the sleeve's
     direction once docked) about ``dock_height_m * height_px / fy`` (1.1 m at 1 m for the D455 colour
