@@ -293,8 +293,10 @@ def _build(cls: type[T], data: dict[str, Any], prefix: str, where: str) -> T:
         raise ConfigError(f"{where}: {prefix.rstrip('.') or 'config'}: {err}") from err
 
 
-def parse_config(data: Any, where: str = "<config>") -> Config:
-    """Validate a decoded YAML document into ``Config``."""
+def parse_config(data: Any, where: str = "<config>", recorded: bool = False) -> Config:
+    """Validate a decoded YAML document into ``Config``. ``recorded``: a configuration a recording stored
+    (the flight happened with it): the rules that guard a deployment against a timeout tighter than PX4's
+    heartbeat allows are not applied, so that older recordings replay with what they flew with."""
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -318,11 +320,11 @@ def parse_config(data: Any, where: str = "<config>") -> Config:
             meta = dict(next(f for f in dataclasses.fields(Config) if f.name == key).metadata)
             out[key] = _convert(value, tp, key, where, meta)
     cfg = Config(**out)
-    _cross_check(cfg, where)
+    _cross_check(cfg, where, recorded)
     return cfg
 
 
-def _cross_check(cfg: Config, where: str) -> None:
+def _cross_check(cfg: Config, where: str, recorded: bool = False) -> None:
     import numpy as np
 
     R = np.asarray(cfg.camera.R_body_cam, dtype=np.float64)
@@ -365,7 +367,7 @@ def _cross_check(cfg: Config, where: str) -> None:
     m = cfg.mavlink
     for name, value in (("mavlink.heartbeat_timeout_s", m.heartbeat_timeout_s),
                         ("guidance.heartbeat_timeout_s", g.heartbeat_timeout_s)):
-        if value <= 2 * PX4_HEARTBEAT_PERIOD_S:  # shorter: one lost heartbeat of PX4's would end an approach
+        if not recorded and value <= 2 * PX4_HEARTBEAT_PERIOD_S:  # one lost heartbeat would end an approach
             raise ConfigError(f"{where}: {name}: expected more than twice PX4's heartbeat period "
                               f"({PX4_HEARTBEAT_PERIOD_S:g} s), so that one lost heartbeat is ridden out, "
                               f"got {value:g}")

@@ -524,8 +524,12 @@ def recorded_config(side: SideChannels) -> Config | None:
         raise RecordingError(f"{where}: JSON nested too deeply to read") from err
     except ValueError as err:
         raise RecordingError(f"{where} is not JSON: {err}") from err
+    g = data.get("guidance") if isinstance(data, dict) else None
+    if isinstance(g, dict) and "heartbeat_timeout_s" not in g:
+        # recorded before guidance had its own heartbeat timeout: its guidance used link_timeout_s for both
+        data = {**data, "guidance": {**g, "heartbeat_timeout_s": g.get("link_timeout_s", 1.5)}}
     try:
-        return parse_config(data, where)
+        return parse_config(data, where, recorded=True)
     except RecursionError as err:
         raise RecordingError(f"{where}: nested too deeply to be a configuration") from err
 

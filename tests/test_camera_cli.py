@@ -313,3 +313,35 @@ def test_depth_in_another_frame_than_colour_is_refused_as_not_aligned(
                        ros_msgs.image_msg(f.depth_m, "32FC1", 0, "camera_color_optical_frame"),
                        ros_msgs.camera_info_msg(f.intrinsics, 0, "camera_color_optical_frame"))
     assert len(list(McapSource(same).frames_sync())) == 1
+
+
+def test_a_recording_started_under_nohup_ignores_the_hang_up(tmp_path: Path) -> None:
+    """nohup ignores SIGHUP, and an installed handler replaced that: the recording stopped at hang-up."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "nohup.mcap"
+
+    def nohup() -> None:
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)
+
+    proc = subprocess.Popen([sys.executable, "-m", "companion", "record", str(out), "--config",
+                             str(small_config(tmp_path)), "--source", "synthetic"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=nohup)
+    try:
+        deadline = time.monotonic() + 20.0
+        partial = tmp_path / "nohup.mcap.partial"
+        while not partial.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.6)
+        proc.send_signal(signal.SIGHUP)
+        time.sleep(1.0)
+        assert proc.poll() is None, "the hang-up stopped a recording started under nohup"
+        proc.send_signal(signal.SIGTERM)
+        _stdout, stderr = proc.communicate(timeout=20)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, stderr
+    assert out.exists() and not (tmp_path / "nohup.mcap.partial").exists()

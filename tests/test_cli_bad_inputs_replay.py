@@ -328,3 +328,21 @@ def test_a_writer_that_failed_does_not_pretend_to_close(tmp_path: Path) -> None:
         w.close()
     w.abort()
     assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_a_recording_made_before_the_heartbeat_timeout_split_replays_with_what_it_flew_with() -> None:
+    """Recordings store their configuration; the old default mavlink.heartbeat_timeout_s 1.5 is refused by
+    today's deployment check, which made every older recording fail to replay without --config."""
+    from companion.config import Config, ConfigError, config_to_dict, parse_config
+    from companion.replay import SideChannels, recorded_config
+
+    old = config_to_dict(Config())
+    old["mavlink"]["heartbeat_timeout_s"] = 1.5
+    del old["guidance"]["heartbeat_timeout_s"]
+    side = SideChannels(metadata={"companion": {"config": json.dumps(old)}})
+    cfg = recorded_config(side)
+    assert cfg is not None
+    assert cfg.guidance.heartbeat_timeout_s == cfg.guidance.link_timeout_s == 1.5  # what its guidance used
+    assert cfg.mavlink.heartbeat_timeout_s == 1.5
+    with pytest.raises(ConfigError, match="heartbeat_timeout_s: expected more than twice"):
+        parse_config(old | {"guidance": {**old["guidance"], "heartbeat_timeout_s": 1.5}})  # a deployment

@@ -6,6 +6,8 @@ fresh arrival stamps: old frames looked live, and the frames never went stale.""
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import dataclasses
 import time
 from pathlib import Path
 
@@ -60,3 +62,32 @@ def test_a_paced_recording_plays_at_rate_and_once_per_flag(tmp_path: Path) -> No
     assert asyncio.run(_play(PacedRecording(McapSource(rec), flag=flag)))[0] == 0
     with pytest.raises(ValueError, match="rate"):
         PacedRecording(McapSource(rec), rate=0.0)
+
+
+def test_a_gap_longer_than_the_frame_timeout_ends_the_playback_and_says_so(tmp_path: Path) -> None:
+    """The daemon's frame timeout restarts the camera during a gap; the restart is refused, naming the gap
+    and the setting that plays through it (not "the recording has ended", which it has not)."""
+    p = tmp_path / "gap.mcap"
+    frames = make_frames(4, period_ns=100_000_000)
+    with McapWriter(p) as w:
+        for f in frames[:2] + [dataclasses.replace(f, t_ns=f.t_ns + 1_500_000_000) for f in frames[2:]]:
+            w.write_frame(f)
+    K = frames[0].intrinsics
+    cfg = Config(camera=CameraConfig(source="mcap", path=str(p), width_px=K.width_px, height_px=K.height_px,
+                                     frame_timeout_s=0.5))
+    factory = make_source_factory(cfg, link=None)
+
+    async def until_timeout() -> int:  # the daemon's camera loop: a frame timeout ends the attempt
+        n = 0
+        async with factory() as src:
+            it = aiter(src)
+            with contextlib.suppress(TimeoutError):
+                while True:
+                    async with asyncio.timeout(cfg.camera.frame_timeout_s):
+                        await anext(it)
+                    n += 1
+        return n
+
+    assert asyncio.run(until_timeout()) == 2
+    with pytest.raises(CameraError, match=r"stopped 0\.1 s into the recording.*camera\.frame_timeout_s"):
+        factory()

@@ -115,10 +115,14 @@ class BaseSource:
 
 
 class PlayedFlag:
-    """Shared by the sources a factory makes for one recording: set once a frame of it was delivered."""
+    """Shared by the sources a factory makes for one recording: set once a frame of it was delivered, with
+    the recording time of the last one and whether the recording was played to its end."""
 
     def __init__(self) -> None:
         self.played = False
+        self.ended = False
+        self.first_t_ns: int | None = None
+        self.last_t_ns: int | None = None
 
 
 class WrappedSource(BaseSource):
@@ -163,7 +167,11 @@ class PacedRecording(WrappedSource):
             if delay > 0:
                 await asyncio.sleep(delay)
             self.flag.played = True
+            if self.flag.first_t_ns is None:
+                self.flag.first_t_ns = frame.t_ns
+            self.flag.last_t_ns = frame.t_ns
             yield frame
+        self.flag.ended = True
 
 
 PoseProvider = Callable[[], tuple[tuple[float, float, float], tuple[float, float, float, float]]]

@@ -93,7 +93,8 @@ async def _record(src: Any, out: Path, topics: FrameTopics, *, frames: int | Non
     writer: McapWriter | None = None
     # a kill (SIGTERM) or a dropped SSH session (SIGHUP) ends the recording as Ctrl-C does: complete file
     loop, task = asyncio.get_running_loop(), asyncio.current_task()
-    stop_signals = (signal.SIGTERM, signal.SIGHUP)
+    # (a SIGHUP that nohup ignores stays ignored)
+    stop_signals = tuple(s for s in (signal.SIGTERM, signal.SIGHUP) if signal.getsignal(s) is not signal.SIG_IGN)
     signalled: list[str] = []
 
     def stop(sig: signal.Signals) -> None:

@@ -120,8 +120,14 @@ def make_source_factory(cfg: Config, link: Any) -> Any:
         flag = PlayedFlag()
 
         def recording() -> Any:
-            if flag.played:
+            if flag.ended:
                 raise CameraError(f"{cfg.camera.path}: the recording has ended (it plays once)")
+            if flag.played:  # the camera task restarted: a gap in the recording longer than the frame timeout
+                at_s = ((flag.last_t_ns or 0) - (flag.first_t_ns or 0)) / 1e9
+                raise CameraError(f"{cfg.camera.path}: playback stopped {at_s:.1f} s into the recording (no "
+                                  f"frame within camera.frame_timeout_s {cfg.camera.frame_timeout_s:g} s: a gap "
+                                  "in it); a recording plays once, not resumed: set camera.frame_timeout_s above "
+                                  "its longest gap to play through")
             return PacedRecording(open_source(cfg.camera), flag=flag)
 
         return recording
@@ -171,6 +177,8 @@ async def run_daemon(cfg: Config, record: str | None) -> int:
     # SIGABRT is systemd's WatchdogSignal: shut down as for SIGTERM (hand-back included) before its SIGKILL;
     # SIGHUP: a dropped SSH session of a daemon started by hand (it killed it with no hand-back, no recording)
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGABRT, signal.SIGHUP):
+        if sig is signal.SIGHUP and signal.getsignal(sig) is signal.SIG_IGN:
+            continue  # started under nohup: a hang-up is to be ignored, as asked
         loop.add_signal_handler(sig, stop.set)
     status = 1
     daemon: Any = None

@@ -40,7 +40,7 @@ waypoint, heading along the sleeve, the nearer of the two) -> ALTITUDE_ADJUST (d
 (``docked`` latches after ``hold_time_s`` within tolerance). A lost target freezes the command, and so does an
 estimate that jumped more than ``max_target_jump_m`` / ``max_target_jump_deg`` from the sleeve being flown to
 (another sleeve, never followed); lost for ``target_lost_abort_s`` -> ABORT; a waypoint not reached within
-``adjust_timeout_s``, link lost (``link_timeout_s``) or operator abort -> ABORT. ABORT holds
+``adjust_timeout_s``, link lost (``heartbeat_timeout_s`` / ``link_timeout_s``) or operator abort -> ABORT. ABORT holds
 ``target_lost_hold_s``, climbs to ``abort_climb_m`` above the last estimate (never descends), holds
 ``abort_hold_s``, then asks PX4 to hold (``out.request_hand_back``: the daemon sends DO_SET_MODE AUTO_LOITER) and
 keeps streaming the top until a heartbeat shows PX4 in AUTO_LOITER or ``hand_back_timeout_s`` has passed,
