@@ -167,3 +167,30 @@ def test_camera_that_stops_delivering_leads_to_hold_then_abort_and_the_daemon_st
     d.send_signal(signal.SIGHUP)
     assert d.wait(15) == 0, b["log"].read_text()[-3000:]
     assert b["notify"].wait_for("STOPPING=1", 2)
+
+
+def test_a_daemon_started_under_nohup_ignores_the_hang_up(tmp_path: Path) -> None:
+    """nohup ignores SIGHUP; the daemon's own SIGHUP handler (for a dropped SSH session) replaced that."""
+    port = _free_udp_port()
+    cfg_path = tmp_path / "config.yaml"
+    cfg_path.write_text(yaml.safe_dump({"camera": {"source": "synthetic", "fps": 10},
+                                        "mavlink": {"url": f"udpout:127.0.0.1:{port}"}, "log_level": "info"}))
+    log = tmp_path / "daemon.log"
+    env = dict(os.environ)
+    env.pop("NOTIFY_SOCKET", None)
+    d = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg_path)], env=env,
+                         stdout=log.open("wb"), stderr=subprocess.STDOUT,
+                         preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
+    try:
+        deadline = time.monotonic() + 60
+        while "ready: camera" not in log.read_text() and time.monotonic() < deadline and d.poll() is None:
+            time.sleep(0.1)
+        assert "ready: camera" in log.read_text(), log.read_text()[-2000:]
+        d.send_signal(signal.SIGHUP)
+        time.sleep(1.0)
+        assert d.poll() is None, "a hang-up stopped a daemon started under nohup"
+        d.send_signal(signal.SIGTERM)
+        assert d.wait(15) == 0, log.read_text()[-2000:]
+    finally:
+        if d.poll() is None:
+            d.kill()
