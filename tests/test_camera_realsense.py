@@ -164,3 +164,10 @@ def test_a_pipeline_that_will_not_stop_does_not_hold_up_closing(caplog: pytest.L
         elapsed_s = asyncio.run(close())
     assert realsense.CLOSE_TIMEOUT_S - 0.1 <= elapsed_s < realsense.CLOSE_TIMEOUT_S + 0.5
     assert "did not stop within" in caplog.text
+
+
+def test_a_frame_exactly_max_backdate_old_is_back_dated_not_dropped() -> None:
+    from companion.camera.realsense import MAX_BACKDATE_S, live_capture_ns
+
+    mono, wall = 5_000_000_000, 10_000_000_000
+    assert live_capture_ns(mono, wall, (wall - MAX_BACKDATE_S * 1e9) / 1e6, True) == mono - 500_000_000

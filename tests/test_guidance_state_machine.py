@@ -519,3 +519,15 @@ def test_the_hand_back_goes_right_after_a_heartbeat_showing_offboard_or_blind_on
     asked = should_hand_back(S.ABORT, inputs, NOW, CFG)
     lost = not connected or hb_age_s > CFG.heartbeat_timeout_s
     assert asked == (lost or (mode == OFFBOARD and hb_age_s <= mode_request_window_s(CFG)))
+
+
+def test_the_mode_request_window_is_50_ms_or_a_tick_and_a_half() -> None:
+    from companion.guidance.state_machine import mode_request_window_s
+
+    assert mode_request_window_s(dataclasses.replace(CFG, rate_hz=50.0)) == 0.05
+    assert mode_request_window_s(dataclasses.replace(CFG, rate_hz=2.5)) == 0.6
+    now = NOW + round(CFG.offboard_warmup_s * SEC)
+    for age_s, asked in ((0.04, True), (0.2, False)):  # the 50 Hz default: 50 ms
+        inputs = GuidanceInputs(t_state_entered_ns=NOW, autopilot=ap(now=now - round(age_s * SEC), mode=POSCTL),
+                                vehicle=vehicle(now=now), arm_p_ned_m=ARM_P, arm_mode=(POSCTL, 0))
+        assert should_request_offboard(S.HOVER_IDENTIFY, inputs, now, CFG) is asked

@@ -298,3 +298,10 @@ def test_a_bare_conductor_is_not_refined_into_a_sleeve() -> None:
     for length in (200.0, 120.0):
         res = refine_box(depth, OrientedBox(320.0, 240.0, length, 24.0, 0.0, 0.6), LocalizationConfig())
         assert not res.refined, res.reason
+
+
+def test_a_retry_fit_that_still_runs_into_its_grown_region_is_not_refined() -> None:
+    d = np.full((480, 640), 9.0, np.float32)  # ground at 9 m, a tilted 110x12 px sleeve at 1 m, centre x 247.6
+    cv2.fillPoly(d, [cv2.boxPoints(((247.6, 316.5), (110.6, 11.9), -16.75)).astype(np.int32)], 1.0)
+    res = refine_box(d, OrientedBox(280.9, 315.1, 50.3, 10.0, -0.452, 0.8), LocalizationConfig())
+    assert not res.refined and "region of interest" in res.reason, (res.reason, res.box)  # retry fit: x 258.5

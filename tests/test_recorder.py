@@ -35,3 +35,35 @@ def test_frames_waiting_for_the_disk_are_bounded_and_json_records_still_pass(tmp
     with path.open("rb") as fh:
         states = [m for _, _, m in make_reader(fh).iter_messages(topics=["/companion/state"])]
     assert len(states) == 60
+
+
+def test_a_frame_slot_is_given_back_once_written_and_when_the_queue_refused_the_frame(tmp_path: Path) -> None:
+    import threading
+    import time
+
+    K = CameraIntrinsics(8, 6, 5.0, 5.0, 4.0, 3.0)
+    f = RGBDFrame(np.zeros((6, 8, 3), np.uint8), np.ones((6, 8), np.float32), K, 0, 0)
+    rec = FlightRecorder(tmp_path / "f.mcap", Config(), queue_size=2, max_frames_queued=3)
+    gate, busy, real = threading.Event(), threading.Event(), rec._writer.write_frame
+
+    def held(*a, **kw):  # a disk that is slow on demand
+        busy.set()
+        assert gate.wait(10)
+        return real(*a, **kw)
+
+    rec._writer.write_frame = held
+    assert rec.frame(f) and busy.wait(10)  # the writer holds it
+    rec.json("/t", "T", {}, 0)
+    rec.json("/t", "T", {}, 0)  # the queue is full
+    assert not rec.frame(f) and not rec.frame(f)  # refused by the queue: their slots are given back
+    gate.set()
+    deadline = time.monotonic() + 10
+    while not rec._queue.empty() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.1)
+    gate.clear()
+    busy.clear()
+    assert rec.frame(f) and busy.wait(10)
+    assert rec.frame(f) and rec.frame(f)  # all 3 slots free again
+    gate.set()
+    rec.close()
