@@ -119,10 +119,13 @@ class PlayedFlag:
     the recording time of the last one and whether the recording was played to its end."""
 
     def __init__(self) -> None:
-        self.played = False
         self.ended = False
         self.first_t_ns: int | None = None
         self.last_t_ns: int | None = None
+
+    @property
+    def played(self) -> bool:
+        return self.first_t_ns is not None
 
 
 class WrappedSource(BaseSource):
@@ -166,7 +169,6 @@ class PacedRecording(WrappedSource):
             delay = t0[0] + (frame.t_ns - t0[1]) * 1e-9 / self.rate - loop.time()
             if delay > 0:
                 await asyncio.sleep(delay)
-            self.flag.played = True
             if self.flag.first_t_ns is None:
                 self.flag.first_t_ns = frame.t_ns
             self.flag.last_t_ns = frame.t_ns
