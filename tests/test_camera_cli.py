@@ -279,7 +279,8 @@ def test_ctrl_c_ends_an_open_ended_recording_with_a_complete_file(tmp_path: Path
     proc = subprocess.Popen([sys.executable, "-m", "companion", "record", str(out), "--config",
                              str(small_config(tmp_path)), "--source", "synthetic"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                            preexec_fn=lambda: (signal.signal(signal.SIGINT, signal.SIG_DFL),
+                                                signal.signal(signal.SIGHUP, signal.SIG_DFL)))
     try:
         deadline = time.monotonic() + 20.0
         partial = tmp_path / "live.mcap.partial"

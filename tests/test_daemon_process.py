@@ -69,9 +69,15 @@ class Notify:
         self.sock.close()
 
 
+def _default_hang_up() -> None:
+    # a test runner started under nohup (or as a background job) passes SIGHUP on ignored, and an ignored
+    # SIGHUP is honoured by the daemon: give the child the default disposition, as a terminal would
+    signal.signal(signal.SIGHUP, signal.SIG_DFL)
+
+
 def _spawn(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen[bytes]:
     return subprocess.Popen([sys.executable, "-m", "companion", *args], env=env, stdout=log.open("wb"),
-                            stderr=subprocess.STDOUT)
+                            stderr=subprocess.STDOUT, preexec_fn=_default_hang_up)
 
 
 @pytest.fixture
