@@ -31,6 +31,7 @@ from companion.guidance.state_machine import (
     GuidanceInputs,
     OperatorCommand,
     Transition,
+    autopilot_problem,
     next_state,
     should_hand_back,
     should_request_offboard,
@@ -135,7 +136,7 @@ def guidance_step(mem: GuidanceMemory, tick: TickInputs, now_ns: int, cfg: Guida
         dt_s = min(max((now_ns - mem.t_last_tick_ns) * 1e-9, 0.0), 2.0 / cfg.rate_hz)
 
     ap = tick.autopilot
-    ap_fresh = ap is not None and ap.connected and (now_ns - ap.t_ns) * 1e-9 <= cfg.heartbeat_timeout_s
+    ap_fresh = autopilot_problem(ap, now_ns, cfg) is None
     active = mem.state in ACTIVE_STATES
     offboard_seen = mem.offboard_seen or (active and ap is not None and ap_fresh and ap.offboard)
     offboard_reached = mem.offboard_reached or offboard_seen or (active and tick.offboard_accepted)

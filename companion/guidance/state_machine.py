@@ -52,6 +52,7 @@ __all__ = [
     "GuidanceInputs",
     "OperatorCommand",
     "Transition",
+    "autopilot_problem",
     "drift_problem",
     "entry_refusal",
     "estimate_is_finite",
@@ -134,7 +135,9 @@ def estimate_is_finite(e: SleeveEstimate) -> bool:
     return _finite(*e.p_ned_m, e.yaw_rad)
 
 
-def _autopilot_problem(ap: AutopilotStatus | None, now_ns: int, cfg: GuidanceConfig) -> str | None:
+def autopilot_problem(ap: AutopilotStatus | None, now_ns: int, cfg: GuidanceConfig) -> str | None:
+    """What is wrong with the autopilot's heartbeat (none, disconnected, older than ``heartbeat_timeout_s``),
+    or None."""
     if ap is None:
         return "no heartbeat from the autopilot"
     if not ap.connected:
@@ -147,7 +150,7 @@ def _autopilot_problem(ap: AutopilotStatus | None, now_ns: int, cfg: GuidanceCon
 
 def link_problem(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> str | None:
     """What is wrong with the autopilot link or the vehicle state, or None."""
-    problem = _autopilot_problem(inputs.autopilot, now_ns, cfg)
+    problem = autopilot_problem(inputs.autopilot, now_ns, cfg)
     if problem is not None:
         return problem
     v = inputs.vehicle
@@ -301,7 +304,7 @@ def should_hand_back(state: ApproachState, inputs: GuidanceInputs, now_ns: int, 
             and _age_s(now_ns, top) >= cfg.abort_hold_s):
         return False
     ap = inputs.autopilot
-    if _autopilot_problem(ap, now_ns, cfg) is not None:
+    if autopilot_problem(ap, now_ns, cfg) is not None:
         return True
     return ap is not None and ap.offboard and _fresh_heartbeat_shows(inputs, now_ns, cfg, None)
 
@@ -321,7 +324,7 @@ def _common_exit(state: ApproachState, inputs: GuidanceInputs, now_ns: int,
                  cfg: GuidanceConfig) -> Transition | None:
     """Exits shared by every active state, in priority order."""
     ap = inputs.autopilot
-    ap_fresh = _autopilot_problem(ap, now_ns, cfg) is None
+    ap_fresh = autopilot_problem(ap, now_ns, cfg) is None
     seen = inputs.offboard_reached and not inputs.offboard_acked_only  # a heartbeat has shown OFFBOARD
     if ap_fresh and ap is not None:
         mode = ap.mode_name or str(ap.main_mode)
