@@ -216,7 +216,7 @@ class RealSenseSource(BaseSource):
             elif self._ended():
                 if self._pending is not None:
                     chosen, self._pending = self._pending[0], None
-                    return self._aligned_frame(chosen, seq, self._capture_ns(chosen))
+                    return self._aligned_frame(chosen, seq, self._recorded_ns(chosen))
                 return None
             if time.monotonic() >= deadline:
                 if self._ended():
@@ -224,12 +224,17 @@ class RealSenseSource(BaseSource):
                 raise FrameTimeoutError(f"{self.description}: no colour+depth frame within "
                                         f"{self.frame_timeout_s:g} s (camera.frame_timeout_s)")
 
+    @staticmethod
+    def _recorded_ns(frames: Any) -> int:
+        """A played-back frameset's time: its recorded stamp."""
+        return round(frames.get_color_frame().get_timestamp() * 1e6)
+
     def _capture_ns(self, frames: Any) -> int | None:
         """The frameset's time: in playback its recorded stamp; live ``live_capture_ns``, None (dropped,
         logged: the first, then every 100th) for a frame too old to use."""
-        color = frames.get_color_frame()
         if self._playback is not None:
-            return round(color.get_timestamp() * 1e6)
+            return self._recorded_ns(frames)
+        color = frames.get_color_frame()
         global_domain = color.get_frame_timestamp_domain() == self._rs.timestamp_domain.global_time
         wall_ns = time.time_ns()
         t_ns = live_capture_ns(time.monotonic_ns(), wall_ns, float(color.get_timestamp()), global_domain)
@@ -269,13 +274,11 @@ class RealSenseSource(BaseSource):
             return pending[0]
         return None
 
-    def _aligned_frame(self, frames: Any, seq: int, t_ns: int | None) -> RGBDFrame:
+    def _aligned_frame(self, frames: Any, seq: int, t_ns: int) -> RGBDFrame:
         aligned = self._align.process(frames)
         color, depth = aligned.get_color_frame(), aligned.get_depth_frame()
         if not color or not depth:
             raise CameraError(f"{self.description}: alignment lost the colour or depth image")
-        if t_ns is None:  # (a pending playback frame always has its stamp)
-            raise CameraError(f"{self.description}: a frame without a usable timestamp")
         return self._to_frame(self._rs, color, depth, seq, t_ns)
 
     def _to_frame(self, rs: Any, color: Any, depth: Any, seq: int, t_ns: int) -> RGBDFrame:
