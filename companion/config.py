@@ -101,6 +101,9 @@ class LocalizationConfig:
     tracker_reset_after_rejects: int = _f(15, 1, 1000, doc="consecutive rejected observations before re-init")
     expected_length_m: tuple[float, ...] = _f((0.2, 2.0), length=2, doc="plausible sleeve length range, m")
     expected_diameter_m: tuple[float, ...] = _f((0.01, 0.2), length=2, doc="plausible sleeve diameter range, m")
+    stereo_baseline_m: float = _f(0.095, 0.0, 1.0, doc="the depth camera's stereo baseline (D455: 95 mm): its "
+                                  "left no-depth band is fx * baseline / Z wider at a surface Z away than where "
+                                  "the depth is farthest; 0 for a depth camera without that band")
 
 
 @dataclass(frozen=True)

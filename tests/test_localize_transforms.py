@@ -276,6 +276,71 @@ def test_a_sleeve_cut_by_the_edge_inside_the_no_depth_band_gives_no_observation(
     assert o is not None and o.refined
 
 
+def _render_east_sleeve(dy_m: float, height_m: float, ground_z_ned_m: float, band: bool
+                        ) -> tuple[object, OrientedBox, VehicleState]:
+    """A sleeve along east, ``dy_m`` east of a camera ``height_m`` above it, looking down (the synthetic D455)."""
+    from dataclasses import replace
+
+    from companion.sim.render import ConductorGeom, DepthModel, Renderer, SceneSpec, SleeveGeom
+
+    dm = DepthModel() if band else replace(DepthModel(), depth_hfov_deg=None, depth_vfov_deg=None)
+    p_sleeve, syaw = (0.0, dy_m, -10.0), math.pi / 2
+    r = Renderer(SceneSpec((SleeveGeom(p_sleeve, syaw),), (ConductorGeom(p_sleeve, syaw),),
+                           ground_z_ned_m=ground_z_ned_m), depth_model=dm, seed=3)
+    cfg = Config()
+    q = quat_from_euler(0.0, 0.0, 0.0)
+    p_vehicle = (0.0, 0.0, -10.0 - height_m)
+    R, o = camera_pose_ned(p_vehicle, q, np.asarray(cfg.camera.R_body_cam), tuple(cfg.camera.t_body_cam_m))
+    res = r.render(R, o)
+    box = res.truth[0].box
+    assert box is not None
+    return res.frame, box, VehicleState(0, p_vehicle, q_ned_frd=q)
+
+
+@pytest.mark.parametrize(("dy_m", "height_m", "ground_z_ned_m"), [
+    (-1.6, 2.0, 5.0),  # ground beyond the depth range: the band is the conductor's (42 px)
+    (-3.6, 4.0, 5.0),
+    (-1.05, 1.5, -8.0),  # ground 2 m below the sleeve: the band of whole columns is 33 px, the sleeve's 49
+])
+def test_a_whole_sleeve_whose_end_lies_in_the_left_no_depth_band_gives_no_observation(
+        dy_m: float, height_m: float, ground_z_ned_m: float) -> None:
+    """The sleeve is whole in the colour image (its box clear of the edge) but its left end lies where the
+    depth camera sees nothing: the depth fit ended at the band and was observed as the sleeve (0.39-0.57 m
+    of 0.6, up to 6 cm off), since only a box at the image edge was checked."""
+    frame, box, state = _render_east_sleeve(dy_m, height_m, ground_z_ned_m, band=True)
+    assert not box.touches_border(848, 480)
+    assert observe(frame, box, state, Config()) is None
+    # the same frame without the bands is observed whole
+    frame, box, state = _render_east_sleeve(dy_m, height_m, ground_z_ned_m, band=False)
+    o = observe(frame, box, state, Config())
+    assert o is not None and o.length_m == pytest.approx(0.6, abs=0.03)
+
+
+def test_a_sleeve_clear_of_the_left_band_is_observed_whole() -> None:
+    for dy_m in (-0.975, -0.9):  # its left end 56 / 78 px from the edge, the sleeve's band 49 px
+        frame, box, state = _render_east_sleeve(dy_m, 1.5, -8.0, band=True)
+        o = observe(frame, box, state, Config())
+        assert o is not None and o.length_m == pytest.approx(0.6, abs=0.03)
+        assert abs(o.p_ned_m[1] - dy_m) < 0.03
+
+
+def test_left_band_edge_is_taken_at_the_sleeve_depth() -> None:
+    from companion.localize.transforms import left_band_edge_px
+
+    fx, b = 424.0, 0.095
+    d = np.full((100, 200), 4.0, np.float32)
+    fov = 22.0
+    d[:, : int(fov + fx * b / 4.0) + 1] = 0.0  # ground 4 m away: 32 whole columns without depth
+    left = int(np.flatnonzero((d > 0.3).any(axis=0))[0])
+    assert left == 33
+    edge = left_band_edge_px(d, left, 0.3, 10.0, fx, b, 1.5)
+    assert edge == pytest.approx(left - fx * b / 4.0 + fx * b / 1.5)  # 20 px wider at 1.5 m
+    assert edge >= fov + fx * b / 1.5  # never narrower than the band at the sleeve
+    assert left_band_edge_px(d, left, 0.3, 10.0, fx, 0.0, 1.5) == left  # no baseline: the whole columns
+    assert left_band_edge_px(d, left, 0.3, 10.0, fx, b, 8.0) == left  # farther than the ground: no wider
+    assert left_band_edge_px(d, 0, 0.3, 10.0, fx, b, 1.5) == 0  # no band
+
+
 def test_ends_in_missing_depth_judges_each_end_by_the_band_of_the_edge_it_points_to() -> None:
     from companion.localize.transforms import ends_in_missing_depth, no_depth_bands_px
 

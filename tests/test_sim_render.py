@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -116,13 +117,39 @@ def test_depth_noise_grows_with_the_square_of_distance():
 
 
 def test_depth_has_no_data_below_min_and_beyond_max_range():
-    model = DepthModel()
+    model = DepthModel(depth_hfov_deg=None, depth_vfov_deg=None)  # the edge bands: the test below
     d_near, _ = _flat_ground_depth(0.4, model)
     assert not (d_near > 0).any()
     d_far, _ = _flat_ground_depth(model.max_depth_m + 2.0, model)
     assert not (d_far > 0).any()
     d_ok, _ = _flat_ground_depth(2.0, model)
     assert (d_ok > 0).mean() > 0.9
+
+
+def test_depth_has_the_d455_no_data_bands_and_the_colour_is_the_same_without_them():
+    """The D455's depth sees 87 x 58 deg against the colour stream's 90 deg across, and its left imager is the
+    stereo reference: aligned depth has no data in bands along the edges, the left one fx * B / Z wider."""
+    clean = DepthModel(noise_k_per_m=0.0, thin_dropout=0, specular_dropout=0, edge_dropout=0, speckle_dropout=0)
+    r_band = Renderer(SceneSpec((), ()), seed=5, depth_model=clean)
+    r_none = Renderer(SceneSpec((), ()), seed=5, depth_model=replace(clean, depth_hfov_deg=None,
+                                                                      depth_vfov_deg=None))
+    K = r_band.K
+    for height_m in (1.5, 4.0):
+        R, pc = camera_pose_ned((0.0, 0.0, -height_m), quat_from_euler(0, 0, 0), R_BODY_CAM_DOWN, (0, 0, 0))
+        a, b = r_band.render(R, pc, seq=3), r_none.render(R, pc, seq=3)
+        assert np.array_equal(a.frame.color_bgr, b.frame.color_bgr)  # no random draw moved
+        assert (b.frame.depth_m > 0).all()
+        valid = a.frame.depth_m > 0
+        cols = np.flatnonzero(valid.any(axis=0))
+        rows = np.flatnonzero(valid.any(axis=1))
+        th, tv = math.tan(math.radians(87.0 / 2)), math.tan(math.radians(58.0 / 2))
+        left = K.cx_px - K.fx_px * th + K.fx_px * clean.stereo_baseline_m / height_m
+        right = K.cx_px + K.fx_px * th
+        assert cols[0] == pytest.approx(left, abs=1.0)
+        assert cols[-1] == pytest.approx(right, abs=1.0)
+        assert rows[0] == pytest.approx(K.cy_px - K.fy_px * tv, abs=1.0)
+        assert rows[-1] == pytest.approx(K.cy_px + K.fy_px * tv, abs=1.0)
+        assert valid[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1].all()
 
 
 def test_thin_conductor_far_away_drops_out_more_than_the_sleeve():

@@ -39,6 +39,7 @@ localization:
   tracker_reset_after_rejects: 15
   expected_length_m: [0.2, 2.0]
   expected_diameter_m: [0.01, 0.2]
+  stereo_baseline_m: 0.095
 guidance:
   rate_hz: 50.0
   dock_height_m: 1.0

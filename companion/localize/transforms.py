@@ -42,6 +42,7 @@ __all__ = [
     "camera_to_ned",
     "ends_in_missing_depth",
     "interpolate_vehicle_state",
+    "left_band_edge_px",
     "no_depth_bands_px",
     "normalized_ray",
     "observe",
@@ -144,24 +145,48 @@ def no_depth_bands_px(depth_m: npt.NDArray[np.floating], min_depth_m: float, max
     return int(cols[0]), int(rows[0]), int(W - 1 - cols[-1]), int(H - 1 - rows[-1])
 
 
+def left_band_edge_px(depth_m: npt.NDArray[np.floating], left_px: int, min_depth_m: float, max_depth_m: float,
+                      fx_px: float, baseline_m: float, depth_at_m: float) -> float:
+    """How many columns from the left edge have no depth *for a surface ``depth_at_m`` away*.
+
+    A stereo camera with the left imager as reference sees no depth where the right imager cannot look:
+    left of ``fov_edge + fx * baseline / Z`` for a surface at Z (the D455's "left invalid band"), so the band
+    is wider for a near sleeve than for the far ground that sets ``left_px`` (the first column holding any
+    depth). The farthest depth in that column bounds the field-of-view edge from above, so the result is
+    never narrower than the band at ``depth_at_m``. With no baseline (or no band) it is ``left_px``."""
+    if left_px <= 0 or baseline_m <= 0.0 or not depth_at_m > 0.0 or not fx_px > 0.0:
+        return float(left_px)
+    col = np.asarray(depth_m[:, left_px], dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        ok = (col > min_depth_m) & (col < max_depth_m)
+    if not ok.any():
+        return float(left_px)
+    z_far = float(col[ok].max())
+    return max(float(left_px), left_px - fx_px * baseline_m / z_far + fx_px * baseline_m / depth_at_m)
+
+
 def ends_in_missing_depth(depth_m: npt.NDArray[np.floating], fine: OrientedBox, min_depth_m: float,
-                          max_depth_m: float, margin_px: float = BORDER_MARGIN_PX) -> bool:
+                          max_depth_m: float, margin_px: float = BORDER_MARGIN_PX, *, fx_px: float = 0.0,
+                          baseline_m: float = 0.0, depth_at_m: float = 0.0) -> bool:
     """Whether an end of the refined box lies at the inner edge of a no-depth band (``no_depth_bands_px``)
     of the image edge it points to: the sleeve may go on inside the band, unseen by the depth camera, and
     then its centre and length are those of the part with depth. Only the edge each end points to counts
     (a sleeve beside a band is not cut by it), and only a band of whole columns / rows without depth (far
-    or missing ground beyond a sleeve leaves its conductor's depth in them)."""
+    or missing ground beyond a sleeve leaves its conductor's depth in them). The left band is taken at the
+    sleeve's depth ``depth_at_m`` (``left_band_edge_px``: a stereo camera's band is wider for near
+    surfaces) when ``fx_px`` and ``baseline_m`` are given."""
     bands = no_depth_bands_px(depth_m, min_depth_m, max_depth_m)
     if bands is None:
         return True
     left, top, right, bottom = bands
+    left_edge = left_band_edge_px(depth_m, left, min_depth_m, max_depth_m, fx_px, baseline_m, depth_at_m)
     H, W = depth_m.shape
     c, s = math.cos(fine.angle_rad), math.sin(fine.angle_rad)
     for sign in (-1.0, 1.0):
         u = fine.cx_px + sign * c * fine.length_px / 2.0
         v = fine.cy_px + sign * s * fine.length_px / 2.0
         du, dv = sign * c, sign * s  # outward along the axis
-        if ((du < -1e-6 and left and u <= left - 0.5 + margin_px)
+        if ((du < -1e-6 and left and u <= left_edge - 0.5 + margin_px)
                 or (du > 1e-6 and right and u >= W - 0.5 - right - margin_px)
                 or (dv < -1e-6 and top and v <= top - 0.5 + margin_px)
                 or (dv > 1e-6 and bottom and v >= H - 0.5 - bottom - margin_px)):
@@ -173,10 +198,11 @@ def observe(frame: RGBDFrame, box: OrientedBox, vehicle_state: VehicleState, cfg
             ) -> SleeveObservation | None:
     """One frame's sleeve observation in local NED from a coarse detector box; None when the sleeve is cut by
     the image edge (the detector's centre outside the image, or the refined box within ``BORDER_MARGIN_PX``
-    of the edge: its centre and length would be those of the visible part; or, where the detector's box
-    reaches the edge, a refined end at the inner edge of a band without depth along the image edge it
-    points to (``ends_in_missing_depth``): aligned depth has no data in a band along the colour image's
-    edges, so the depth fit of a sleeve cut by the edge can end short of it), when the depth does not
+    of the edge: its centre and length would be those of the visible part; or a refined end at the inner
+    edge of a band without depth along the image edge it points to (``ends_in_missing_depth``): aligned
+    depth has no data in a band along the colour image's edges, wider on the left for a near sleeve
+    (``localization.stereo_baseline_m``), so the depth fit of a sleeve that runs into it ends short of the
+    sleeve's end, whether or not the sleeve reaches the image edge), when the depth does not
     refine the box (the depth there does not show a whole sleeve: no estimate rather than one from the
     detector's box alone), when there is no usable depth at the sleeve, or when its measured size is
     implausible (outside half / 1.5x the configured ranges).
@@ -191,11 +217,11 @@ def observe(frame: RGBDFrame, box: OrientedBox, vehicle_state: VehicleState, cfg
     ref = refine_box(frame.depth_m, box, loc)
     if not ref.refined or ref.box.touches_border(intr.width_px, intr.height_px, BORDER_MARGIN_PX):
         return None
-    if box.touches_border(intr.width_px, intr.height_px, BORDER_MARGIN_PX) and ends_in_missing_depth(
-            frame.depth_m, ref.box, loc.min_depth_m, loc.max_depth_m):
-        return None
     dist = sleeve_distance(frame.depth_m, ref.box, intr, loc)
     if dist is None:
+        return None
+    if ends_in_missing_depth(frame.depth_m, ref.box, loc.min_depth_m, loc.max_depth_m, fx_px=intr.fx_px,
+                             baseline_m=loc.stereo_baseline_m, depth_at_m=dist.distance_m):
         return None
     R_body_cam = np.asarray(cfg.camera.R_body_cam, dtype=np.float64)
     t_body_cam = np.asarray(cfg.camera.t_body_cam_m, dtype=np.float64)

@@ -7,7 +7,9 @@ Scene (local NED, metres): a horizontal ground plane at ``ground_z_ned_m`` with 
 horizontal conductors (long cylinders), and sleeves (finite metallic cylinders coaxial with a conductor).
 Depth error model (``DepthModel``): noise sigma = k * Z^2 (k = 0.005 /m gives 2 % RMS at 4 m), part white and
 part spatially correlated, no data below ``min_depth_m`` or beyond ``max_depth_m``, dropouts on thin
-surfaces (projected diameter below a few pixels), on specular highlights, at depth edges, and speckle.
+surfaces (projected diameter below a few pixels), on specular highlights, at depth edges, and speckle, and
+none outside the depth camera's field of view (the bands along the image edges, the left one wider for near
+surfaces: ``DepthModel.depth_hfov_deg``).
 Image effects: exposure gain, Gaussian blur, colour noise, fog.
 
 Ground truth per sleeve: the minimum-area rectangle of its *visible* silhouette (``OrientedBox``), the visible
@@ -83,6 +85,14 @@ class DepthModel:
     specular_dropout: float = 0.5
     edge_dropout: float = 0.35
     speckle_dropout: float = 0.01
+    # Where aligned depth has no data at all (D455 datasheet: depth FOV 87 x 58 deg against the colour
+    # stream's 90 deg across; the left imager is the stereo reference, so a point the right imager cannot
+    # see, left of ``-tan(hfov/2) + baseline / Z`` in normalised x, has no depth: the "left invalid band",
+    # ``fx * baseline / Z`` px wide). Colour and depth cameras are taken as co-located. None: depth
+    # everywhere (the camera's own FOV).
+    depth_hfov_deg: float | None = 87.0
+    depth_vfov_deg: float | None = 58.0
+    stereo_baseline_m: float = 0.095
 
 
 @dataclass(frozen=True)
@@ -315,6 +325,23 @@ class Renderer:
             axial[tv0 - v0:tv1 - v0, tu0 - u0:tu1 - u0] = sx
         return depth, axial
 
+    def _outside_depth_fov(self, z: F32) -> npt.NDArray[np.bool_]:
+        """Pixels the depth camera does not see (``DepthModel.depth_hfov_deg`` etc.): the bands along the
+        colour image's edges, and the left invalid band, wider for nearer surfaces (no random draw)."""
+        dm = self.depth_model
+        H, W = z.shape
+        out = np.zeros((H, W), bool)
+        xn = self._xn[None, :]
+        yn = self._yn[:, None]
+        if dm.depth_vfov_deg is not None:
+            out |= np.broadcast_to(np.abs(yn) > math.tan(math.radians(dm.depth_vfov_deg) / 2), (H, W))
+        if dm.depth_hfov_deg is not None:
+            th = math.tan(math.radians(dm.depth_hfov_deg) / 2)
+            with np.errstate(divide="ignore"):
+                shadow = np.where(z > 0, np.float32(dm.stereo_baseline_m) / z, np.float32(0.0))
+            out |= (xn > th) | (xn < -th + shadow)
+        return out
+
     # ------------------------------------------------------------------------------------------- render
 
     def render(self, R_ned_cam: F64, p_ned_cam_m: F64 | Vec3, t_ns: int = 0, seq: int = 0,
@@ -473,6 +500,7 @@ class Renderer:
         edge = (np.maximum(gxe, gye) > 0.05 * zz)
         drop |= edge & (u < dm.edge_dropout)
         drop |= rng.random((H, W), dtype=np.float32) < dm.speckle_dropout
+        drop |= self._outside_depth_fov(z)
         depth_out = np.where(drop, 0.0, noisy).astype(np.float32)
         np.maximum(depth_out, 0.0, out=depth_out)
 
