@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -11,7 +12,14 @@ from hypothesis import strategies as st
 
 from companion.geometry import quat_to_matrix, wrap_pi
 from companion.sim.scenario import load_scenario
-from companion.sim.vehicle import KinematicVehicle, Target, VehicleLimits, WindModel, vehicle_for_run
+from companion.sim.vehicle import (
+    EstimateError,
+    KinematicVehicle,
+    Target,
+    VehicleLimits,
+    WindModel,
+    vehicle_for_run,
+)
 
 
 def fly(v: KinematicVehicle, seconds: float, dt_s: float = 0.02) -> tuple[float, float, float]:
@@ -113,3 +121,80 @@ def test_a_vehicle_for_a_scenario_run_starts_at_its_start_pose() -> None:
     assert math.degrees(v.truth().yaw_rad) == pytest.approx(run.start.yaw_deg)
     fly(v, 2.0)
     assert np.allclose(v.true_pose()[0], run.start.position_ned_m, atol=1e-6)
+
+
+def test_the_vehicle_flies_its_estimate_so_the_truth_is_off_by_the_estimators_error() -> None:
+    """PX4 holds its *estimated* position on the setpoint: with an estimator bias b the true position settles
+    at target - b, and the heading at the target less the heading error."""
+    err = EstimateError(horizontal_m=0.3, vertical_m=0.1, tau_s=1e6, yaw_deg=3.0)  # a bias that barely moves
+    v = KinematicVehicle((0.0, 0.0, -10.0), 0.0, seed=4, estimate_error=err)
+    b0 = np.asarray(v.position_bias_m)
+    assert np.linalg.norm(b0) > 0.01 and v.yaw_bias_rad != 0.0
+    # at the start it holds where it is (its estimate is the target): no jump
+    fly(v, 2.0)
+    assert np.allclose(v.true_pose()[0], (0.0, 0.0, -10.0), atol=1e-3)
+    v.set_target(Target((2.0, -1.0, -11.0), 0.5))
+    fly(v, 25.0)
+    p_est, _v, q_est = v.estimate()
+    b = np.asarray(v.position_bias_m)
+    assert np.allclose(p_est, (2.0, -1.0, -11.0), atol=5e-3)  # the estimate is on the target
+    assert np.allclose(np.asarray(v.true_pose()[0]), np.array((2.0, -1.0, -11.0)) - b, atol=5e-3)
+    assert v.truth().yaw_rad == pytest.approx(0.5 - v.yaw_bias_rad, abs=1e-3)
+    # the published attitude is the true one turned by the heading error about the vertical
+    R_est, R_true = quat_to_matrix(q_est), quat_to_matrix(v.true_pose()[1])
+    yaw_est = math.atan2(R_est[1, 0], R_est[0, 0])
+    assert yaw_est == pytest.approx(0.5, abs=1e-3)
+    assert R_est[2] == pytest.approx(R_true[2], abs=1e-9)  # tilt unchanged
+
+
+def test_the_estimator_bias_wanders_with_its_sigma_and_correlation_time() -> None:
+    err = EstimateError(horizontal_m=0.2, vertical_m=0.05, tau_s=5.0)
+    samples = []
+    for seed in range(6):
+        v = KinematicVehicle((0.0, 0.0, -10.0), 0.0, seed=seed, estimate_error=err)
+        for _ in range(60):
+            v.step(1.0)
+            samples.append(v.position_bias_m)
+    s = np.asarray(samples)
+    assert s.std(axis=0) == pytest.approx([0.2, 0.2, 0.05], rel=0.25)
+    a = s[:, 0].reshape(6, 60)
+    lag5 = np.mean([np.corrcoef(r[:-5], r[5:])[0, 1] for r in a])
+    assert 0.1 < lag5 < 0.7  # exp(-1) = 0.37 at one correlation time
+
+
+def test_no_estimator_error_flies_as_before() -> None:
+    a = KinematicVehicle((0.0, 0.0, -10.0), 0.3, seed=7, wind=WindModel((1.0, 0.0, 0.0), 0.5))
+    b = KinematicVehicle((0.0, 0.0, -10.0), 0.3, seed=7, wind=WindModel((1.0, 0.0, 0.0), 0.5),
+                         estimate_error=EstimateError())
+    for v in (a, b):
+        v.set_target(Target((3.0, 2.0, -12.0), 1.0))
+        fly(v, 5.0)
+    assert a.true_pose() == b.true_pose()
+    assert a.estimate()[0] == a.true_pose()[0] and a.estimate()[2] == a.true_pose()[1]
+
+
+def test_a_scenario_run_gives_its_vehicle_the_estimator_error() -> None:
+    from companion.sim.scenario import parse_scenario
+
+    data = {"runs": [{"sleeve": {"position_ned_m": [0, 0, -10]}, "start": {"position_ned_m": [0, 0, -12]},
+                      "estimate_error": {"horizontal_m": 0.1, "vertical_m": 0.02, "tau_s": 20, "yaw_deg": 1.5}}]}
+    run = parse_scenario(data, "t", "t.yaml").runs[0]
+    v = vehicle_for_run(run)
+    assert v.estimate_error == EstimateError(0.1, 0.02, 20.0, 1.5)
+    assert v.true_pose()[0] == (0.0, 0.0, -12.0)
+    assert v.estimate()[0] != v.true_pose()[0]
+
+
+@pytest.mark.parametrize(("err", "where"), [
+    ({"yaw_deg": -1}, "runs[0].estimate_error.yaw_deg"),
+    ({"tau_s": 0}, "runs[0].estimate_error.tau_s"),
+    ({"bias_m": 0.1}, "runs[0].estimate_error.bias_m: unknown key"),
+    ([0.1], "runs[0].estimate_error: expected a mapping"),
+])
+def test_a_bad_estimator_error_names_its_key(err: object, where: str) -> None:
+    from companion.sim.scenario import ScenarioError, parse_scenario
+
+    data = {"runs": [{"sleeve": {"position_ned_m": [0, 0, -10]}, "start": {"position_ned_m": [0, 0, -12]},
+                      "estimate_error": err}]}
+    with pytest.raises(ScenarioError, match=re.escape(where)):
+        parse_scenario(data, "t", "runs")

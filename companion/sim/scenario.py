@@ -52,6 +52,17 @@ class WindSpec:
 
 
 @dataclass(frozen=True)
+class EstimateErrorSpec:
+    """The autopilot's state-estimate error (``vehicle.EstimateError``): position bias one-sigma per axis
+    (horizontal, vertical), its correlation time, and a constant heading error one-sigma."""
+
+    horizontal_m: float = 0.0
+    vertical_m: float = 0.0
+    tau_s: float = 30.0
+    yaw_deg: float = 0.0
+
+
+@dataclass(frozen=True)
 class Run:
     name: str
     sleeve: SleeveSpec
@@ -65,6 +76,7 @@ class Run:
     position_noise_m: float = 0.0
     camera_stall_after_s: float | None = None  # fault injection: the synthetic camera stops delivering frames
     camera_stall_duration_s: float = 5.0
+    estimate_error: EstimateErrorSpec = field(default_factory=EstimateErrorSpec)
 
 
 @dataclass(frozen=True)
@@ -75,11 +87,12 @@ class Scenario:
 
 _KEYS = {
     "run": {"name", "sleeve", "conductor", "start", "wind", "seed", "timeout_s", "ground", "camera_tilt_deg",
-            "position_noise_m", "camera_stall_after_s", "camera_stall_duration_s"},
+            "position_noise_m", "camera_stall_after_s", "camera_stall_duration_s", "estimate_error"},
     "sleeve": {"position_ned_m", "yaw_deg", "length_m", "diameter_m"},
     "conductor": {"diameter_m", "extra_offsets_m"},
     "start": {"position_ned_m", "yaw_deg"},
     "wind": {"mean_mps", "gust_mps"},
+    "estimate_error": {"horizontal_m", "vertical_m", "tau_s", "yaw_deg"},
 }
 
 
@@ -137,6 +150,11 @@ def _run(d: Any, where: str, index: int) -> Run:
     w = _mapping(d.get("wind", {}) or {}, "wind", f"{where}.wind")
     wind = WindSpec(_vec3(w.get("mean_mps", [0, 0, 0]), f"{where}.wind.mean_mps"),
                     _num(w.get("gust_mps", 0.0), f"{where}.wind.gust_mps", 0, 30))
+    e = _mapping(d.get("estimate_error", {}) or {}, "estimate_error", f"{where}.estimate_error")
+    est = EstimateErrorSpec(_num(e.get("horizontal_m", 0.0), f"{where}.estimate_error.horizontal_m", 0, 5),
+                            _num(e.get("vertical_m", 0.0), f"{where}.estimate_error.vertical_m", 0, 5),
+                            _num(e.get("tau_s", 30.0), f"{where}.estimate_error.tau_s", 0.1, 3600),
+                            _num(e.get("yaw_deg", 0.0), f"{where}.estimate_error.yaw_deg", 0, 30))
     seed = d.get("seed", index)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ScenarioError(f"{where}.seed: expected an integer >= 0, got {seed!r}")
@@ -156,7 +174,7 @@ def _run(d: Any, where: str, index: int) -> Run:
                _num(d.get("position_noise_m", 0.0), f"{where}.position_noise_m", 0, 1),
                None if d.get("camera_stall_after_s") is None
                else _num(d["camera_stall_after_s"], f"{where}.camera_stall_after_s", 0, 3600),
-               _num(d.get("camera_stall_duration_s", 5.0), f"{where}.camera_stall_duration_s", 0, 3600))
+               _num(d.get("camera_stall_duration_s", 5.0), f"{where}.camera_stall_duration_s", 0, 3600), est)
 
 
 def parse_scenario(data: Any, name: str, where: str) -> Scenario:

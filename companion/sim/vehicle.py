@@ -4,7 +4,10 @@
 limits on horizontal/vertical speed and acceleration and on yaw rate, a first-order velocity lag with a small
 integrator (so steady wind is rejected), wind (mean + Ornstein-Uhlenbeck gusts acting through drag) and
 attitude from the commanded acceleration (thrust along body -z). ``true_pose()`` is the truth for the
-synthetic camera; ``estimate()`` is what the autopilot publishes (truth + seeded position noise).
+synthetic camera; ``estimate()`` is what the autopilot publishes: truth + the estimator's error
+(``EstimateError``: a wandering position bias and a heading error) + seeded white position noise. The vehicle
+flies its estimate, as PX4 does: it holds its *estimated* position on the target, so its true position is
+the target less the bias.
 
 ``VehicleEndpoint`` speaks MAVLink 2 as system 1 component 1 (MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4), armed
 and in air, with the PX4 modes POSCTL, AUTO_LOITER and OFFBOARD:
@@ -44,7 +47,7 @@ import numpy as np
 import numpy.typing as npt
 
 from companion.domain import Quat, Vec3
-from companion.geometry import quat_from_matrix, wrap_pi
+from companion.geometry import quat_from_euler, quat_from_matrix, quat_multiply, wrap_pi
 from companion.mavlink.codec import Codec, DecodedFrame
 from companion.mavlink.px4 import (
     MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
@@ -68,8 +71,8 @@ from companion.mavlink.px4 import (
 from companion.mavlink.transport import Addr, UdpTransport
 from companion.sim.scenario import Run
 
-__all__ = ["KinematicVehicle", "Target", "VehicleEndpoint", "VehicleLimits", "VehicleTruth", "WindModel",
-           "step_dynamics", "vehicle_for_run"]
+__all__ = ["EstimateError", "KinematicVehicle", "Target", "VehicleEndpoint", "VehicleLimits", "VehicleTruth",
+           "WindModel", "step_dynamics", "vehicle_for_run"]
 
 log = logging.getLogger(__name__)
 F64 = npt.NDArray[np.float64]
@@ -97,6 +100,19 @@ class WindModel:
     mean_mps: Vec3 = (0.0, 0.0, 0.0)
     gust_mps: float = 0.0  # one-sigma of the horizontal gust (vertical: 30 %)
     gust_tau_s: float = 2.0
+
+
+@dataclass(frozen=True)
+class EstimateError:
+    """The autopilot's state-estimate error (PX4's EKF on GNSS): a position bias that wanders as a first-order
+    Gauss-Markov process (stationary one-sigma ``horizontal_m`` on north and east, ``vertical_m`` down,
+    correlation time ``tau_s``) and a constant heading error (one-sigma ``yaw_deg``), drawn from the run's
+    seed. The default is no error."""
+
+    horizontal_m: float = 0.0
+    vertical_m: float = 0.0
+    tau_s: float = 30.0
+    yaw_deg: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -176,16 +192,23 @@ class KinematicVehicle:
     """Seeded, deterministic kinematic multicopter (see the module docstring)."""
 
     def __init__(self, p_ned_m: Vec3, yaw_rad: float = 0.0, *, limits: VehicleLimits | None = None,
-                 wind: WindModel | None = None, position_noise_m: float = 0.0, seed: int = 0) -> None:
+                 wind: WindModel | None = None, position_noise_m: float = 0.0, seed: int = 0,
+                 estimate_error: EstimateError | None = None) -> None:
         self.limits = limits or VehicleLimits()
         self.wind = wind or WindModel()
         self.position_noise_m = position_noise_m
+        self.estimate_error = estimate_error or EstimateError()
         self._rng = np.random.default_rng(seed)
         self._noise_rng = np.random.default_rng([seed, 1])
+        self._err_rng = np.random.default_rng([seed, 2])
         self._gust = np.zeros(3)
+        ee = self.estimate_error
+        self._bias_sigma = np.array([ee.horizontal_m, ee.horizontal_m, ee.vertical_m], dtype=np.float64)
+        self._bias = self._bias_sigma * self._err_rng.standard_normal(3)  # the process's stationary spread
+        self._yaw_bias = math.radians(ee.yaw_deg) * float(self._err_rng.standard_normal())
         q = attitude_from_accel(np.zeros(3), yaw_rad)
         self._s = VehicleTruth(0.0, p_ned_m, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), wrap_pi(yaw_rad), 0.0, q)
-        self.target = Target(p_ned_m, wrap_pi(yaw_rad))
+        self.hold_here()
 
     @property
     def t_s(self) -> float:
@@ -195,8 +218,28 @@ class KinematicVehicle:
         self.target = target
 
     def hold_here(self) -> None:
-        """Hold the current position and heading (what PX4's POSCTL / AUTO_LOITER do on entry)."""
-        self.target = Target(self._s.p_ned_m, self._s.yaw_rad)
+        """Hold the current (estimated) position and heading (what PX4's POSCTL / AUTO_LOITER do on entry)."""
+        self.target = Target(_vec(np.asarray(self._s.p_ned_m) + self._bias), self.estimated_yaw_rad())
+
+    @property
+    def position_bias_m(self) -> Vec3:
+        """The estimator's position error now (estimate - truth, without the white noise)."""
+        return _vec(self._bias)
+
+    @property
+    def yaw_bias_rad(self) -> float:
+        """The estimator's heading error (estimate - truth)."""
+        return self._yaw_bias
+
+    def estimated_yaw_rad(self) -> float:
+        return wrap_pi(self._s.yaw_rad + self._yaw_bias)
+
+    def _true_target(self) -> Target:
+        """The target in the true frame: the controller drives the estimate onto the target."""
+        t = self.target
+        p = None if t.p_ned_m is None else _vec(np.asarray(t.p_ned_m) - self._bias)
+        yaw = None if t.yaw_rad is None else wrap_pi(t.yaw_rad - self._yaw_bias)
+        return Target(p, yaw, t.v_ned_mps)
 
     def wind_now(self) -> F64:
         return np.asarray(self.wind.mean_mps, dtype=np.float64) + self._gust
@@ -213,7 +256,11 @@ class KinematicVehicle:
                 sigma = self.wind.gust_mps * np.array([1.0, 1.0, 0.3])
                 kick = sigma * math.sqrt(2.0 * h / tau) * self._rng.standard_normal(3)
                 self._gust += -self._gust * (h / tau) + kick
-            self._s = step_dynamics(self._s, self.target, self.limits, self.wind_now(), h)
+            if h > 0.0 and self._bias_sigma.any():
+                tau_b = self.estimate_error.tau_s
+                self._bias += (-self._bias * (h / tau_b)
+                               + self._bias_sigma * math.sqrt(2.0 * h / tau_b) * self._err_rng.standard_normal(3))
+            self._s = step_dynamics(self._s, self._true_target(), self.limits, self.wind_now(), h)
 
     def truth(self) -> VehicleTruth:
         return self._s
@@ -222,12 +269,19 @@ class KinematicVehicle:
         """(p_ned_m, q_ned_frd) of the real vehicle, for the synthetic camera."""
         return self._s.p_ned_m, self._s.q_ned_frd
 
+    def estimated_attitude(self) -> Quat:
+        """The published attitude: the true one turned by the heading error about the vertical."""
+        if self._yaw_bias == 0.0:
+            return self._s.q_ned_frd
+        return quat_multiply(quat_from_euler(0.0, 0.0, self._yaw_bias), self._s.q_ned_frd)
+
     def estimate(self) -> tuple[Vec3, Vec3, Quat]:
-        """(p_ned_m, v_ned_mps, q_ned_frd) as the autopilot publishes them: position with seeded noise."""
-        p = np.asarray(self._s.p_ned_m)
+        """(p_ned_m, v_ned_mps, q_ned_frd) as the autopilot publishes them: the estimator's error, and
+        position with seeded white noise."""
+        p = np.asarray(self._s.p_ned_m) + self._bias
         if self.position_noise_m > 0.0:
             p = p + self._noise_rng.normal(0.0, self.position_noise_m, 3)
-        return _vec(p), self._s.v_ned_mps, self._s.q_ned_frd
+        return _vec(p), self._s.v_ned_mps, self.estimated_attitude()
 
 
 # ------------------------------------------------------------------------------------------------ endpoint
@@ -446,8 +500,8 @@ class VehicleEndpoint:
             if self._next_pub_ns <= self._t_ns:
                 self._next_pub_ns = self._t_ns + self._pub_ns
         if self._att_ns is not None and self._t_ns >= self._next_att_ns:
-            truth = self.vehicle.truth()  # (the attitude carries no noise: estimate() would draw some)
-            q_att, rates_att = truth.q_ned_frd, (0.0, 0.0, truth.yaw_rate_rad_s)
+            truth = self.vehicle.truth()  # (estimate() would draw position noise)
+            q_att, rates_att = self.vehicle.estimated_attitude(), (0.0, 0.0, truth.yaw_rate_rad_s)
             tb_att = self._time_boot_ms()
             self._broadcast(lambda c: c.attitude_quaternion(tb_att, q_att, rates_att))
             self._next_att_ns += self._att_ns
@@ -576,8 +630,10 @@ class VehicleEndpoint:
 
 
 def vehicle_for_run(run: Run, limits: VehicleLimits | None = None) -> KinematicVehicle:
-    """A vehicle at a scenario run's start pose, with its wind, position noise and seed."""
+    """A vehicle at a scenario run's start pose, with its wind, estimator error, position noise and seed."""
+    e = run.estimate_error
     return KinematicVehicle(run.start.position_ned_m, math.radians(run.start.yaw_deg), limits=limits,
                             wind=WindModel(run.wind.mean_mps, run.wind.gust_mps),
-                            position_noise_m=run.position_noise_m, seed=run.seed)
+                            position_noise_m=run.position_noise_m, seed=run.seed,
+                            estimate_error=EstimateError(e.horizontal_m, e.vertical_m, e.tau_s, e.yaw_deg))
 
