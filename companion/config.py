@@ -132,6 +132,10 @@ class GuidanceConfig:
     max_target_jump_m: float = _f(0.3, 0.01, 10.0, doc="once flying to the sleeve, an estimate this far from it "
                                   "is another target: hold, never follow")
     max_target_jump_deg: float = _f(10.0, 0.1, 90.0, doc="the same for the sleeve's yaw")
+    max_target_drift_mps: float = _f(0.05, 0.0, 1.0, doc="the sleeve the jump is measured from follows a usable "
+                                     "estimate at most this fast (the drift of PX4's position estimate moves the "
+                                     "sleeve in the local frame); 0: it never moves")
+    max_target_drift_dps: float = _f(0.5, 0.0, 10.0, doc="the same for the sleeve's yaw (heading drift)")
     position_tolerance_m: float = _f(0.05, 0.005, 2.0)
     yaw_tolerance_deg: float = _f(2.0, 0.1, 45.0)
     hold_time_s: float = _f(2.0, 0.0, 60.0)

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from companion.config import GuidanceConfig
 from companion.domain import ApproachState, AutopilotStatus, Setpoint, SleeveEstimate, VehicleState
-from companion.geometry import quat_from_euler
+from companion.geometry import quat_from_euler, wrap_half_pi
 from companion.guidance import (
     EnvelopeContext,
     Guidance,
@@ -766,10 +766,13 @@ def test_a_heartbeat_right_after_the_ack_still_showing_the_old_mode_is_not_a_tak
     assert out.state is S.IDLE and "left OFFBOARD" in out.transition.reason
 
 
-def test_an_estimate_walking_away_in_small_steps_is_not_followed_beyond_the_jump_limit() -> None:
+def test_an_estimate_walking_away_in_small_steps_is_followed_no_further_than_the_jump_and_drift_limits() -> None:
+    """1 m/s of walking is no drift of PX4's estimate: the reference follows it at max_target_drift_mps only,
+    so the vehicle holds once the estimate is max_target_jump_m past that (and aborts later)."""
     f = _docked_flight()
     docked = f.log[-1].setpoint
     assert docked is not None
+    t0 = f.now
     states = []
     for k in range(1, 41):  # 0.1 m further east every 5 ticks: 4 m in all
         p = (SLEEVE[0], SLEEVE[1] + 0.1 * (k // 5 + 1), SLEEVE[2])
@@ -778,7 +781,68 @@ def test_an_estimate_walking_away_in_small_steps_is_not_followed_beyond_the_jump
             states.append(out.state)
             sp = out.setpoint
             assert sp is not None
-            assert sp.p_ned_m[1] - docked.p_ned_m[1] <= CFG.max_target_jump_m + 1e-9
+            drift = CFG.max_target_drift_mps * (f.now - t0) * 1e-9
+            assert sp.p_ned_m[1] - docked.p_ned_m[1] <= CFG.max_target_jump_m + drift + 1e-9
     assert f.g.memory.sleeve is not None
-    assert math.dist(f.g.memory.sleeve.p_ned_m, SLEEVE) <= CFG.max_target_jump_m
+    assert math.dist(f.g.memory.sleeve.p_ned_m, SLEEVE) <= CFG.max_target_jump_m + drift + 1e-9
     assert any("jumped" in n for o in f.log for n in o.notes)
+    # and with no drift allowed the old rule holds exactly
+    cfg0 = dataclasses.replace(CFG, max_target_drift_mps=0.0)
+    g = Flight(cfg=cfg0)
+    g.tick(OperatorCommand.ARM)
+    g.until(S.HOLD)
+    for k in range(1, 41):
+        p = (SLEEVE[0], SLEEVE[1] + 0.1 * (k // 5 + 1), SLEEVE[2])
+        for _ in range(5):
+            g.tick(est=estimate(g.now, p=p))
+    assert g.g.memory.sleeve is not None
+    assert math.dist(g.g.memory.sleeve.p_ned_m, SLEEVE) <= CFG.max_target_jump_m + 1e-9
+
+
+# ------------------------------------------------------------------ drift of PX4's position estimate
+
+
+def test_a_slow_drift_of_the_estimate_is_followed_while_docked_and_never_taken_for_a_jump() -> None:
+    """PX4's GNSS position estimate wanders: the sleeve, fixed in the world, moves in the local frame at a few
+    cm/s. A reference fixed at identification called 0.3 m of that a jump and aborted a good hold (the
+    ``estimator`` scenario's GNSS runs)."""
+    f = _docked_flight()
+    rate = 0.8 * CFG.max_target_drift_mps
+    t0 = f.now
+    p = SLEEVE
+    for _ in range(round(30.0 * CFG.rate_hz)):  # 30 s: 1.2 m of drift, four times the jump limit
+        dt = (f.now - t0) * 1e-9
+        p = (SLEEVE[0] + rate * dt * 0.6, SLEEVE[1] + rate * dt * 0.8, SLEEVE[2])
+        out = f.tick(est=estimate(f.now, p=p))
+        assert out.state is S.HOLD, out.transition.reason
+        assert not any("lost" in n for n in out.notes)
+    assert f.g.memory.sleeve is not None and f.g.memory.sleeve.p_ned_m == p
+    sp = f.log[-1].setpoint
+    assert sp is not None
+    assert math.hypot(sp.p_ned_m[0] - p[0], sp.p_ned_m[1] - p[1]) < 0.02  # still docked over the sleeve
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.tuples(st.floats(-0.6, 0.6), st.floats(-0.6, 0.6), st.floats(-0.3, 0.3),
+                          st.floats(-0.4, 0.4), st.booleans()), min_size=1, max_size=60))
+def test_the_jump_reference_moves_no_faster_than_the_drift_limits_and_not_at_all_while_the_target_is_lost(
+    offsets: list[tuple[float, float, float, float, bool]]
+) -> None:
+    f = _docked_flight()
+    for dx, dy, dz, dyaw, seen in offsets:
+        before = f.g.memory.identified
+        assert before is not None
+        t_prev = f.g.memory.t_last_tick_ns
+        est = estimate(f.now, p=(SLEEVE[0] + dx, SLEEVE[1] + dy, SLEEVE[2] + dz), yaw=SLEEVE_YAW + dyaw)
+        out = f.tick(est=est if seen else None)
+        after = out.memory.identified
+        if out.state not in (S.POSITION_ADJUST, S.ALTITUDE_ADJUST, S.HOLD):
+            break
+        assert after is not None and t_prev is not None
+        dt = min((out.memory.t_last_tick_ns - t_prev) * 1e-9, 2.0 / CFG.rate_hz)  # type: ignore[operator]
+        moved = math.dist(after.p_ned_m, before.p_ned_m)
+        turned = abs(wrap_half_pi(after.yaw_rad - before.yaw_rad))
+        assert moved <= CFG.max_target_drift_mps * dt + 1e-12
+        assert turned <= math.radians(CFG.max_target_drift_dps) * dt + 1e-12
+        if not seen or any("lost" in n for n in out.notes) or out.memory.t_target_lost_since_ns is not None:
+            assert after == before  # a lost target never moves the reference

@@ -59,6 +59,8 @@ guidance:
   adjust_timeout_s: 120.0
   max_target_jump_m: 0.3
   max_target_jump_deg: 10.0
+  max_target_drift_mps: 0.05
+  max_target_drift_dps: 0.5
   position_tolerance_m: 0.05
   yaw_tolerance_deg: 2.0
   hold_time_s: 2.0

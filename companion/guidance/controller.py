@@ -32,6 +32,7 @@ from companion.guidance.state_machine import (
     OperatorCommand,
     Transition,
     autopilot_problem,
+    follow_approached,
     next_state,
     should_hand_back,
     should_request_offboard,
@@ -71,7 +72,8 @@ class GuidanceMemory:
     offboard_seen: bool = False  # a heartbeat showed OFFBOARD
     t_offboard_requested_ns: int | None = None
     sleeve: SleeveEstimate | None = None  # the last usable estimate (what the plan and the envelope use)
-    identified: SleeveEstimate | None = None  # the estimate when POSITION_ADJUST began (the jump reference)
+    identified: SleeveEstimate | None = None  # the jump reference: the estimate when POSITION_ADJUST began,
+    # since moved toward each usable estimate at most max_target_drift_mps (follow_approached)
     dock_yaw_rad: float | None = None  # heading chosen for this approach (follows the estimate, never flips)
     last_setpoint: Setpoint | None = None  # the last emitted (enveloped) setpoint
     t_target_lost_since_ns: int | None = None
@@ -163,6 +165,9 @@ def guidance_step(mem: GuidanceMemory, tick: TickInputs, now_ns: int, cfg: Guida
             dock_yaw = choose_dock_yaw(sleeve.yaw_rad, ref)
         else:
             dock_yaw = choose_dock_yaw(sleeve.yaw_rad, dock_yaw)
+    identified = mem.identified
+    if mem.state in _TRACKING and problem is None and tick.estimate is not None and identified is not None:
+        identified = follow_approached(identified, tick.estimate, dt_s, cfg)
     lost_since = None
     if mem.state in _TRACKING and problem is not None:
         lost_since = mem.t_target_lost_since_ns if mem.t_target_lost_since_ns is not None else now_ns
@@ -185,7 +190,7 @@ def guidance_step(mem: GuidanceMemory, tick: TickInputs, now_ns: int, cfg: Guida
     state = tr.state
     new = dataclasses.replace(mem, t_last_tick_ns=now_ns, offboard_reached=offboard_reached,
                               offboard_seen=offboard_seen, sleeve=sleeve, dock_yaw_rad=dock_yaw,
-                              t_target_lost_since_ns=lost_since)
+                              identified=identified, t_target_lost_since_ns=lost_since)
     if state is not mem.state:
         new = dataclasses.replace(new, state=state, t_state_entered_ns=now_ns)
         if state is ApproachState.IDLE:

@@ -35,6 +35,7 @@ arming pose streamed in HOVER_IDENTIFY must never pull the vehicle back against 
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from dataclasses import dataclass
@@ -56,6 +57,7 @@ __all__ = [
     "drift_problem",
     "entry_refusal",
     "estimate_is_finite",
+    "follow_approached",
     "frames_problem",
     "link_problem",
     "next_state",
@@ -182,8 +184,10 @@ def target_problem(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> 
     point's horizontal offset, whatever the heading) within ``max_radius_m`` of the arming position
     horizontally, the mid waypoint not more than ``max_radius_m`` above it and the docked pose not more than
     that below it; and (once the vehicle flies to the sleeve) it lies within ``max_target_jump_m`` and
-    ``max_target_jump_deg`` of the sleeve identified then (``approached``): another sleeve, or the estimate
-    walked away, is never followed.
+    ``max_target_jump_deg`` of the sleeve identified then (``approached``, which since follows usable
+    estimates no faster than ``max_target_drift_mps`` / ``max_target_drift_dps``: ``follow_approached``):
+    another sleeve, or an estimate walking away faster than the drift of PX4's position estimate, is never
+    followed.
     """
     problem = frames_problem(inputs.t_last_frame_ns, now_ns, cfg)
     if problem is not None:
@@ -215,6 +219,28 @@ def target_problem(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> 
             return (f"sleeve estimate jumped {jump_m:.2f} m / {jump_deg:.0f} deg from the sleeve being "
                     "approached")
     return None
+
+
+def follow_approached(ref: SleeveEstimate, estimate: SleeveEstimate, dt_s: float, cfg: GuidanceConfig
+                      ) -> SleeveEstimate:
+    """The sleeve being approached (the jump reference), moved toward a usable ``estimate`` by at most
+    ``max_target_drift_mps * dt_s`` (straight toward it) and ``max_target_drift_dps * dt_s`` in yaw.
+
+    PX4's position estimate drifts (a GNSS fix wanders by decimetres a minute), and the sleeve, fixed in the
+    world, drifts with it in the local frame: a reference fixed at identification would call that drift a
+    jump and abort a good approach (the ``estimator`` scenario). The reference follows slow drift only: a jump
+    to another sleeve outruns it, and while the target is lost (the caller moves it only for a usable
+    estimate) it does not move at all, so a walking estimate is followed no faster than the drift limit."""
+    dt = max(0.0, dt_s)
+    step_m = cfg.max_target_drift_mps * dt
+    d = [e - r for e, r in zip(estimate.p_ned_m, ref.p_ned_m, strict=True)]
+    dist = math.sqrt(sum(x * x for x in d))
+    k = 1.0 if dist <= step_m else step_m / dist
+    p: Vec3 = (ref.p_ned_m[0] + k * d[0], ref.p_ned_m[1] + k * d[1], ref.p_ned_m[2] + k * d[2])
+    step_rad = math.radians(cfg.max_target_drift_dps) * dt
+    dyaw = wrap_half_pi(estimate.yaw_rad - ref.yaw_rad)
+    yaw = wrap_half_pi(ref.yaw_rad + max(-step_rad, min(step_rad, dyaw)))
+    return dataclasses.replace(ref, p_ned_m=p, yaw_rad=yaw)
 
 
 def target_lost_s(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> float:
