@@ -99,6 +99,9 @@ class LocalizationConfig:
     tracker_meas_sigma_m: float = _f(0.03, 0.0001, 10.0, doc="base per-observation position noise")
     tracker_meas_sigma_yaw_deg: float = _f(2.0, 0.01, 90.0)
     tracker_reset_after_rejects: int = _f(15, 1, 1000, doc="consecutive rejected observations before re-init")
+    tracker_drift_m_per_sqrt_s: float = _f(0.03, 0.0, 1.0, doc="process noise of the sleeve's position in the "
+                                           "local frame, which moves as PX4's position estimate drifts (a "
+                                           "random walk, m per sqrt(s)): 0.03 follows a plain GNSS fix")
     expected_length_m: tuple[float, ...] = _f((0.2, 2.0), length=2, doc="plausible sleeve length range, m")
     expected_diameter_m: tuple[float, ...] = _f((0.01, 0.2), length=2, doc="plausible sleeve diameter range, m")
     stereo_baseline_m: float = _f(0.095, 0.0, 1.0, doc="the depth camera's stereo baseline (D455: 95 mm): its "

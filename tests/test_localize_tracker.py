@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -30,16 +31,19 @@ def noisy_stream(rng: np.random.Generator, n: int, p0: tuple[float, float, float
         yield obs(t0 + 0.05 * i, p, yaw0 + math.radians(rng.normal(0.0, sigma_yaw_deg)))
 
 
-def test_tracker_converges_on_a_static_sleeve_and_becomes_confident() -> None:
+@pytest.mark.parametrize("drift", [0.01, CFG.tracker_drift_m_per_sqrt_s])
+def test_tracker_converges_on_a_static_sleeve_and_becomes_confident(drift: float) -> None:
     rng = np.random.default_rng(0)
-    tr = SleeveTracker(CFG)
+    cfg = replace(CFG, tracker_drift_m_per_sqrt_s=drift)
+    tr = SleeveTracker(cfg)
     assert tr.estimate(0) is None
     p0 = (5.0, -3.0, -11.1)
     for o in noisy_stream(rng, 60, p0, math.radians(30)):
         tr.update(o)
     est = tr.estimate(int(3.0 * 1e9))
     assert est is not None
-    assert est.p_ned_m == pytest.approx(p0, abs=0.015)
+    # within three of its own sigmas; 1.5 cm with an RTK-grade drift (1 cm per sqrt(s))
+    assert est.p_ned_m == pytest.approx(p0, abs=min(0.015 if drift <= 0.01 else 1.0, 3 * max(est.sigma_p_m)))
     assert math.degrees(est.yaw_rad) == pytest.approx(30.0, abs=1.0)
     assert est.confident
     assert est.n_observations >= 55
@@ -168,3 +172,26 @@ def test_gates_tells_the_tracked_sleeve_from_another_without_changing_the_state(
     assert not tr.gates(obs(1.1, (0.0, 0.45, -10.0), 0.0))
     assert not tr.gates(obs(1.1, (0.0, 0.0, -10.0), math.radians(40)))
     assert tr.state == before
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_tracker_follows_the_drift_of_the_local_frame_without_rejecting_the_sleeve(seed: int) -> None:
+    """The sleeve is fixed in the world; PX4's GNSS position estimate wanders (here a Gauss-Markov bias of
+    0.3 m one-sigma, 60 s correlation time, as the ``estimator`` scenario's GNSS runs), so it moves in the
+    local frame. At 1 cm per sqrt(s) of process noise the filter lagged, gated the sleeve's observations out
+    and re-seeded over and over."""
+    rng = np.random.default_rng(seed)
+    tr = SleeveTracker(CFG)
+    p0 = np.array([5.0, -3.0, -11.1])
+    bias = np.zeros(3)
+    dt, sigma, tau = 0.05, np.array([0.3, 0.3, 0.1]), 60.0
+    accepted = 0
+    n = 600  # 30 s at 20 Hz
+    for i in range(n):
+        bias += -bias * dt / tau + sigma * math.sqrt(2 * dt / tau) * rng.standard_normal(3)
+        p = tuple(float(v) for v in p0 + bias + rng.normal(0.0, 0.02, 3))
+        accepted += tr.update(obs(0.05 * i, p, math.radians(30) + math.radians(rng.normal(0.0, 1.5))))
+    est = tr.estimate(int(0.05 * (n - 1) * 1e9))
+    assert est is not None and est.confident
+    assert accepted >= 0.97 * n
+    assert np.linalg.norm(np.asarray(est.p_ned_m) - (p0 + bias)) < 0.04

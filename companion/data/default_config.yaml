@@ -37,6 +37,7 @@ localization:
   tracker_meas_sigma_m: 0.03
   tracker_meas_sigma_yaw_deg: 2.0
   tracker_reset_after_rejects: 15
+  tracker_drift_m_per_sqrt_s: 0.03
   expected_length_m: [0.2, 2.0]
   expected_diameter_m: [0.01, 0.2]
   stereo_baseline_m: 0.095

@@ -3,8 +3,11 @@
 The state is the sleeve centre in NED with a per-axis variance and the *doubled* yaw angle ``2 yaw`` with its
 variance: a line's heading is defined modulo pi, and doubling it makes it an ordinary angle modulo 2 pi, so
 innovations are wrapped once and 89 deg and -89 deg average to 90 deg, not 0. Each axis is a scalar Kalman
-filter for a constant with a small process noise (the vehicle's local position estimate drifts slowly), so
-the filter keeps listening and the reported sigma grows while no observation arrives.
+filter for a constant with a process noise: the sleeve is fixed in the world but not in PX4's local frame,
+which drifts with the vehicle's position estimate (``tracker_drift_m_per_sqrt_s``, 3 cm per sqrt(s): at
+1 cm a plain GNSS fix's drift outran the filter, its observations were gated out and the tracker re-seeded
+over and over, so a held approach never counted as docked; the ``estimator`` scenario). So the filter keeps
+listening and the reported sigma grows while no observation arrives.
 
 Measurement noise: ``tracker_meas_sigma_m`` scaled by ``max(1, (distance / 2 m)^2)`` (depth noise grows as
 Z^2), combined with the observation's own depth spread, tripled for unrefined (coarse-box) observations
@@ -38,7 +41,6 @@ from companion.geometry import wrap_half_pi, wrap_pi
 
 __all__ = ["SleeveTracker", "TrackerState", "estimate_of", "measurement_sigma", "tracker_gates", "tracker_step"]
 
-_Q_POS_M2_PER_S = 0.01**2  # process noise, position variance per second
 _Q_YAW2_RAD2_PER_S = math.radians(0.4) ** 2  # process noise of the doubled yaw, per second
 _PENDING_MAX = 12
 
@@ -133,7 +135,8 @@ class _Innovation:
 def _innovation(state: TrackerState, obs: SleeveObservation, cfg: LocalizationConfig) -> _Innovation:
     # predict: a static target with a little process noise
     dt_s = max(0.0, (obs.t_ns - state.t_update_ns) * 1e-9)
-    var_p = tuple(v + _Q_POS_M2_PER_S * dt_s for v in state.var_p_m2)
+    q_p = cfg.tracker_drift_m_per_sqrt_s**2
+    var_p = tuple(v + q_p * dt_s for v in state.var_p_m2)
     var_y2 = state.var_yaw2_rad2 + _Q_YAW2_RAD2_PER_S * dt_s
     s_p, s_y = measurement_sigma(obs, cfg)
     nu = [z - x for z, x in zip(obs.p_ned_m, state.p_ned_m, strict=True)]
@@ -196,7 +199,8 @@ def estimate_of(state: TrackerState, now_ns: int, cfg: LocalizationConfig) -> Sl
     if not state.initialized:
         return None
     dt_s = max(0.0, (now_ns - state.t_update_ns) * 1e-9)
-    sig_p = tuple(math.sqrt(v + _Q_POS_M2_PER_S * dt_s) for v in state.var_p_m2)
+    q_p = cfg.tracker_drift_m_per_sqrt_s**2
+    sig_p = tuple(math.sqrt(v + q_p * dt_s) for v in state.var_p_m2)
     sig_yaw = 0.5 * math.sqrt(state.var_yaw2_rad2 + _Q_YAW2_RAD2_PER_S * dt_s)
     confident = (state.n_accepted >= cfg.tracker_min_observations
                  and max(sig_p) <= cfg.tracker_confident_sigma_m
