@@ -104,9 +104,16 @@ class LocalizationConfig:
                                            "random walk, m per sqrt(s)): 0.03 follows a plain GNSS fix")
     expected_length_m: tuple[float, ...] = _f((0.2, 2.0), length=2, doc="plausible sleeve length range, m")
     expected_diameter_m: tuple[float, ...] = _f((0.01, 0.2), length=2, doc="plausible sleeve diameter range, m")
-    stereo_baseline_m: float = _f(0.095, 0.0, 1.0, doc="the depth camera's stereo baseline (D455: 95 mm): its "
-                                  "left no-depth band is fx * baseline / Z wider at a surface Z away than where "
-                                  "the depth is farthest; 0 for a depth camera without that band")
+    stereo_baseline_m: float = _f(0.095, 0.0, 1.0, doc="the depth camera's stereo baseline, from the left "
+                                  "(reference) imager to the right one (D455: 95 mm): aligned depth's left band "
+                                  "is fx * (baseline - depth_to_color_x_m) / Z wider for a surface Z away; 0 for "
+                                  "a depth camera without such a band")
+    depth_to_color_x_m: float = _f(0.059, -1.0, 1.0, doc="the colour camera's offset right of the depth "
+                                   "camera's reference imager (D455: 59 mm): aligned depth's right band is "
+                                   "fx * it / Z wider for a surface Z away")
+    depth_min_fov_deg: tuple[float, ...] = _f(
+        (84.0, 57.0), 1.0, 179.0, length=2, doc="the narrowest field of view (across, down) the depth camera may "
+        "have (D455: 87 +- 3 x 58 +- 1 deg): a band without depth wider than it allows is not the camera's")
 
 
 @dataclass(frozen=True)

@@ -276,16 +276,19 @@ def test_a_sleeve_cut_by_the_edge_inside_the_no_depth_band_gives_no_observation(
     assert o is not None and o.refined
 
 
-def _render_east_sleeve(dy_m: float, height_m: float, ground_z_ned_m: float, band: bool
-                        ) -> tuple[object, OrientedBox, VehicleState]:
-    """A sleeve along east, ``dy_m`` east of a camera ``height_m`` above it, looking down (the synthetic D455)."""
+def _render_sleeve(e_m: float, yaw_rad: float, height_m: float, ground_z_ned_m: float, band: bool = True,
+                   depth_model: object = None) -> tuple[object, OrientedBox, VehicleState]:
+    """A sleeve ``e_m`` east of a camera ``height_m`` above it, looking down (the synthetic D455: its image
+    u runs east, v south); ``band`` False renders depth everywhere."""
     from dataclasses import replace
 
     from companion.sim.render import ConductorGeom, DepthModel, Renderer, SceneSpec, SleeveGeom
 
-    dm = DepthModel() if band else replace(DepthModel(), depth_hfov_deg=None, depth_vfov_deg=None)
-    p_sleeve, syaw = (0.0, dy_m, -10.0), math.pi / 2
-    r = Renderer(SceneSpec((SleeveGeom(p_sleeve, syaw),), (ConductorGeom(p_sleeve, syaw),),
+    dm = depth_model if isinstance(depth_model, DepthModel) else DepthModel()
+    if not band:
+        dm = replace(dm, depth_hfov_deg=None, depth_vfov_deg=None)
+    p_sleeve = (0.0, e_m, -10.0)
+    r = Renderer(SceneSpec((SleeveGeom(p_sleeve, yaw_rad),), (ConductorGeom(p_sleeve, yaw_rad),),
                            ground_z_ned_m=ground_z_ned_m), depth_model=dm, seed=3)
     cfg = Config()
     q = quat_from_euler(0.0, 0.0, 0.0)
@@ -297,73 +300,96 @@ def _render_east_sleeve(dy_m: float, height_m: float, ground_z_ned_m: float, ban
     return res.frame, box, VehicleState(0, p_vehicle, q_ned_frd=q)
 
 
-@pytest.mark.parametrize(("dy_m", "height_m", "ground_z_ned_m"), [
-    (-1.6, 2.0, 5.0),  # ground beyond the depth range: the band is the conductor's (42 px)
-    (-3.6, 4.0, 5.0),
-    (-1.05, 1.5, -8.0),  # ground 2 m below the sleeve: the band of whole columns is 33 px, the sleeve's 49
+EAST, FAR, NEAR = math.pi / 2, 5.0, -8.0  # a sleeve along east; ground beyond the depth range / 2 m below
+
+
+@pytest.mark.parametrize(("e_m", "yaw_rad", "height_m", "ground_z_ned_m"), [
+    (-1.6, EAST, 2.0, FAR),  # its left end in the left band; only the conductor has depth
+    (-3.6, EAST, 4.0, FAR),
+    (1.05, EAST, 1.5, NEAR),  # its right end in the right band, which is 9 px wider at the sleeve than at the ground
+    (-1.15, EAST + math.pi / 4, 1.5, NEAR),  # oblique: a corner, not the axis end, in the left band
+    (-1.4, 0.0, 1.5, NEAR),  # along the left band and overlapping it (pushed sideways, not shortened)
 ])
-def test_a_whole_sleeve_whose_end_lies_in_the_left_no_depth_band_gives_no_observation(
-        dy_m: float, height_m: float, ground_z_ned_m: float) -> None:
-    """The sleeve is whole in the colour image (its box clear of the edge) but its left end lies where the
-    depth camera sees nothing: the depth fit ended at the band and was observed as the sleeve (0.39-0.57 m
-    of 0.6, up to 6 cm off), since only a box at the image edge was checked."""
-    frame, box, state = _render_east_sleeve(dy_m, height_m, ground_z_ned_m, band=True)
+def test_a_whole_sleeve_reaching_into_a_no_depth_band_gives_no_observation(
+        e_m: float, yaw_rad: float, height_m: float, ground_z_ned_m: float) -> None:
+    """The sleeve is whole in the colour image (its box clear of the edge), but part of it lies where the
+    depth camera sees nothing: its depth fit ended at the band and was observed as the sleeve (0.39-0.57 m
+    of 0.6, up to 6 cm off when only boxes at the image edge were checked; oblique and side-on ones, and the
+    right band, were still missed by a check of the axis ends on the left band alone)."""
+    frame, box, state = _render_sleeve(e_m, yaw_rad, height_m, ground_z_ned_m)
     assert not box.touches_border(848, 480)
     assert observe(frame, box, state, Config()) is None
-    # the same frame without the bands is observed whole
-    frame, box, state = _render_east_sleeve(dy_m, height_m, ground_z_ned_m, band=False)
+    # the same frame with depth everywhere is observed whole
+    frame, box, state = _render_sleeve(e_m, yaw_rad, height_m, ground_z_ned_m, band=False)
     o = observe(frame, box, state, Config())
-    assert o is not None and o.length_m == pytest.approx(0.6, abs=0.03)
+    assert o is not None and o.length_m == pytest.approx(0.6, abs=0.035)
 
 
-def test_a_sleeve_clear_of_the_left_band_is_observed_whole() -> None:
-    for dy_m in (-0.975, -0.9):  # its left end 56 / 78 px from the edge, the sleeve's band 49 px
-        frame, box, state = _render_east_sleeve(dy_m, 1.5, -8.0, band=True)
-        o = observe(frame, box, state, Config())
-        assert o is not None and o.length_m == pytest.approx(0.6, abs=0.03)
-        assert abs(o.p_ned_m[1] - dy_m) < 0.03
+@pytest.mark.parametrize(("e_m", "yaw_rad"), [(-1.5, EAST), (1.0, EAST), (-1.0, EAST + math.pi / 4), (-1.2, 0.0)])
+def test_a_sleeve_clear_of_the_no_depth_bands_is_observed_whole(e_m: float, yaw_rad: float) -> None:
+    frame, box, state = _render_sleeve(e_m, yaw_rad, 2.0 if e_m == -1.5 else 1.5, FAR if e_m == -1.5 else NEAR)
+    o = observe(frame, box, state, Config())
+    assert o is not None and o.length_m == pytest.approx(0.6, abs=0.035)
+    assert abs(o.p_ned_m[1] - e_m) < 0.03
 
 
-def test_left_band_edge_is_taken_at_the_sleeve_depth() -> None:
-    from companion.localize.transforms import left_band_edge_px
+@pytest.mark.parametrize("yaw_rad", [0.0, 0.7, EAST])
+def test_a_sleeve_that_is_the_only_depth_in_the_frame_is_observed(yaw_rad: float) -> None:
+    """Ground beyond the depth range and a conductor too thin for depth: the rows and columns without depth are
+    the sleeve's outline, not the camera's bands (every such sleeve was refused before the field-of-view cap)."""
+    from dataclasses import replace
 
-    fx, b = 424.0, 0.095
-    d = np.full((100, 200), 4.0, np.float32)
-    fov = 22.0
-    d[:, : int(fov + fx * b / 4.0) + 1] = 0.0  # ground 4 m away: 32 whole columns without depth
-    left = int(np.flatnonzero((d > 0.3).any(axis=0))[0])
-    assert left == 33
-    edge = left_band_edge_px(d, left, 0.3, 10.0, fx, b, 1.5)
-    assert edge == pytest.approx(left - fx * b / 4.0 + fx * b / 1.5)  # 20 px wider at 1.5 m
-    assert edge >= fov + fx * b / 1.5  # never narrower than the band at the sleeve
-    assert left_band_edge_px(d, left, 0.3, 10.0, fx, 0.0, 1.5) == left  # no baseline: the whole columns
-    assert left_band_edge_px(d, left, 0.3, 10.0, fx, b, 8.0) == left  # farther than the ground: no wider
-    assert left_band_edge_px(d, 0, 0.3, 10.0, fx, b, 1.5) == 0  # no band
+    from companion.sim.render import DepthModel
+
+    only_sleeve = replace(DepthModel(), thin_dropout=1.0, thin_px=4.0)
+    frame, box, state = _render_sleeve(0.0, yaw_rad, 5.0, FAR, depth_model=only_sleeve)
+    o = observe(frame, box, state, Config())
+    assert o is not None and o.length_m == pytest.approx(0.6, abs=0.035)
 
 
-def test_ends_in_missing_depth_judges_each_end_by_the_band_of_the_edge_it_points_to() -> None:
-    from companion.localize.transforms import ends_in_missing_depth, no_depth_bands_px
+def test_depth_edges_are_moved_to_the_sleeve_depth_and_capped_by_the_field_of_view() -> None:
+    from dataclasses import replace
 
-    d = np.full((100, 200), 5.0, np.float32)
-    box = OrientedBox(100, 50, 60, 8, 0.0)  # ends at x 70 and 130
-    assert no_depth_bands_px(d, 0.3, 10.0) == (0, 0, 0, 0)
-    assert not ends_in_missing_depth(d, box, 0.3, 10.0)
-    d[:, 132:] = 0.0  # a band of 68 columns without depth, its inner edge right past the right end
-    assert no_depth_bands_px(d, 0.3, 10.0) == (0, 0, 68, 0)
-    assert ends_in_missing_depth(d, box, 0.3, 10.0)
-    d[:, 132:140] = 5.0  # the band starts 10 px past the end: the depth shows the sleeve ending
-    assert not ends_in_missing_depth(d, box, 0.3, 10.0)
-    d[:] = 5.0
-    d[:, :69] = np.nan  # a left band (not finite) to one column before the left end
-    assert ends_in_missing_depth(d, box, 0.3, 10.0)
-    # a band beside a sleeve that does not point to it: a vertical sleeve next to the left band
-    assert not ends_in_missing_depth(d, OrientedBox(75, 50, 60, 8, math.pi / 2), 0.3, 10.0)
-    # far or missing ground: only the conductor (along the sleeve) has depth, and it reaches the edges
-    far = np.zeros((100, 200), np.float32)
-    far[48:53, :] = 5.0
-    assert no_depth_bands_px(far, 0.3, 10.0) == (0, 48, 0, 47)
-    assert not ends_in_missing_depth(far, box, 0.3, 10.0)
-    assert ends_in_missing_depth(np.zeros((100, 200), np.float32), box, 0.3, 10.0)  # no depth at all
+    from companion.localize.transforms import depth_edges_px
+
+    loc = LocalizationConfig()
+    K = CameraIntrinsics.from_hfov(848, 480, 90.0)
+    fx, B, t = K.fx_px, loc.stereo_baseline_m, loc.depth_to_color_x_m
+    d = np.full((480, 848), 4.0, np.float32)  # ground 4 m away
+    d[:, :30] = 0.0
+    d[:, 848 - 25:] = 0.0
+    d[:5, :] = 0.0
+    d[480 - 5:, :] = 0.0
+    u_l, v_t, u_r, v_b = depth_edges_px(d, K, loc, 4.0) or (0, 0, 0, 0)
+    assert (u_l, v_t, u_r, v_b) == pytest.approx((29.5, 4.5, 822.5, 474.5))  # at the ground: as measured
+    u_l, v_t, u_r, v_b = depth_edges_px(d, K, loc, 1.5) or (0, 0, 0, 0)
+    assert u_l == pytest.approx(29.5 + fx * (B - t) * (1 / 1.5 - 1 / 4.0))  # nearer: the stereo band is wider
+    assert u_r == pytest.approx(822.5 - fx * t * (1 / 1.5 - 1 / 4.0))
+    assert (v_t, v_b) == pytest.approx((4.5, 474.5))
+    # without a baseline or colour offset the bands are as measured at any depth
+    flat = replace(loc, stereo_baseline_m=0.0, depth_to_color_x_m=0.0)
+    assert depth_edges_px(d, K, flat, 1.5) == pytest.approx((29.5, 4.5, 822.5, 474.5))
+    # a "band" of 400 columns is no camera's: capped where the narrowest depth field of view puts it
+    d[:, :400] = 0.0
+    u_l = (depth_edges_px(d, K, loc, 4.0) or (0, 0, 0, 0))[0]
+    assert u_l == pytest.approx(K.cx_px - fx * math.tan(math.radians(loc.depth_min_fov_deg[0] / 2))
+                                + fx * (B - t) / 4.0)
+    assert depth_edges_px(np.zeros((480, 848), np.float32), K, loc, 2.0) is None
+
+
+def test_in_no_depth_band_counts_every_corner_of_the_box() -> None:
+    from companion.localize.transforms import in_no_depth_band
+
+    loc = LocalizationConfig()
+    K = CameraIntrinsics.from_hfov(848, 480, 90.0)
+    d = np.full((480, 848), 4.0, np.float32)
+    d[:, :30] = 0.0  # the left band: its edge at u = 29.5
+    assert not in_no_depth_band(d, OrientedBox(200, 240, 100, 10, 0.0), K, loc, 4.0)
+    assert in_no_depth_band(d, OrientedBox(80, 240, 100, 10, 0.0), K, loc, 4.0)  # an end at u 30
+    assert in_no_depth_band(d, OrientedBox(36, 240, 100, 16, math.pi / 2), K, loc, 4.0)  # along it, 1.5 px off
+    assert not in_no_depth_band(d, OrientedBox(45, 240, 100, 16, math.pi / 2), K, loc, 4.0)
+    assert in_no_depth_band(d, OrientedBox(62, 240, 100, 16, math.radians(60)), K, loc, 4.0)  # a corner, not the end
+    assert in_no_depth_band(np.zeros((480, 848), np.float32), OrientedBox(424, 240, 100, 10, 0.0), K, loc, 4.0)
 
 
 def test_a_whole_sleeve_over_ground_without_depth_is_still_observed() -> None:

@@ -128,7 +128,8 @@ def test_depth_has_no_data_below_min_and_beyond_max_range():
 
 def test_depth_has_the_d455_no_data_bands_and_the_colour_is_the_same_without_them():
     """The D455's depth sees 87 x 58 deg against the colour stream's 90 deg across, and its left imager is the
-    stereo reference: aligned depth has no data in bands along the edges, the left one fx * B / Z wider."""
+    stereo reference, 59 mm left of the colour camera: aligned depth has no data in bands along the edges, the
+    left one fx * (B - t) / Z wider, the right one fx * t / Z."""
     clean = DepthModel(noise_k_per_m=0.0, thin_dropout=0, specular_dropout=0, edge_dropout=0, speckle_dropout=0)
     r_band = Renderer(SceneSpec((), ()), seed=5, depth_model=clean)
     r_none = Renderer(SceneSpec((), ()), seed=5, depth_model=replace(clean, depth_hfov_deg=None,
@@ -143,8 +144,9 @@ def test_depth_has_the_d455_no_data_bands_and_the_colour_is_the_same_without_the
         cols = np.flatnonzero(valid.any(axis=0))
         rows = np.flatnonzero(valid.any(axis=1))
         th, tv = math.tan(math.radians(87.0 / 2)), math.tan(math.radians(58.0 / 2))
-        left = K.cx_px - K.fx_px * th + K.fx_px * clean.stereo_baseline_m / height_m
-        right = K.cx_px + K.fx_px * th
+        B, t = clean.stereo_baseline_m, clean.color_offset_m
+        left = K.cx_px - K.fx_px * th + K.fx_px * (B - t) / height_m
+        right = K.cx_px + K.fx_px * th - K.fx_px * t / height_m
         assert cols[0] == pytest.approx(left, abs=1.0)
         assert cols[-1] == pytest.approx(right, abs=1.0)
         assert rows[0] == pytest.approx(K.cy_px - K.fy_px * tv, abs=1.0)

@@ -41,6 +41,8 @@ localization:
   expected_length_m: [0.2, 2.0]
   expected_diameter_m: [0.01, 0.2]
   stereo_baseline_m: 0.095
+  depth_to_color_x_m: 0.059
+  depth_min_fov_deg: [84.0, 57.0]
 guidance:
   rate_hz: 50.0
   dock_height_m: 1.0

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from companion.config import Config
+from companion.config import Config, LocalizationConfig
 from companion.domain import CameraIntrinsics, OrientedBox, RGBDFrame, SleeveObservation, Vec3, VehicleState
 from companion.geometry import quat_slerp, quat_to_matrix, wrap_half_pi
 from companion.localize.distance import metres_per_px, sleeve_distance
@@ -40,9 +40,10 @@ __all__ = [
     "axis_ned",
     "axis_yaw_ned",
     "camera_to_ned",
-    "ends_in_missing_depth",
+    "depth_edges_px",
+    "end_in_no_depth_band",
+    "in_no_depth_band",
     "interpolate_vehicle_state",
-    "left_band_edge_px",
     "no_depth_bands_px",
     "normalized_ray",
     "observe",
@@ -145,51 +146,99 @@ def no_depth_bands_px(depth_m: npt.NDArray[np.floating], min_depth_m: float, max
     return int(cols[0]), int(rows[0]), int(W - 1 - cols[-1]), int(H - 1 - rows[-1])
 
 
-def left_band_edge_px(depth_m: npt.NDArray[np.floating], left_px: int, min_depth_m: float, max_depth_m: float,
-                      fx_px: float, baseline_m: float, depth_at_m: float) -> float:
-    """How many columns from the left edge have no depth *for a surface ``depth_at_m`` away*.
-
-    A stereo camera with the left imager as reference sees no depth where the right imager cannot look:
-    left of ``fov_edge + fx * baseline / Z`` for a surface at Z (the D455's "left invalid band"), so the band
-    is wider for a near sleeve than for the far ground that sets ``left_px`` (the first column holding any
-    depth). The farthest depth in that column bounds the field-of-view edge from above, so the result is
-    never narrower than the band at ``depth_at_m``. With no baseline (or no band) it is ``left_px``."""
-    if left_px <= 0 or baseline_m <= 0.0 or not depth_at_m > 0.0 or not fx_px > 0.0:
-        return float(left_px)
-    col = np.asarray(depth_m[:, left_px], dtype=np.float64)
+def _far_depth(depth_m: npt.NDArray[np.floating], col: int | None, row: int | None, min_depth_m: float,
+               max_depth_m: float) -> float | None:
+    """The farthest valid depth in one column (or row), None when it has none."""
+    a = np.asarray(depth_m[:, col] if col is not None else depth_m[row, :], dtype=np.float64)
     with np.errstate(invalid="ignore"):
-        ok = (col > min_depth_m) & (col < max_depth_m)
-    if not ok.any():
-        return float(left_px)
-    z_far = float(col[ok].max())
-    return max(float(left_px), left_px - fx_px * baseline_m / z_far + fx_px * baseline_m / depth_at_m)
+        ok = (a > min_depth_m) & (a < max_depth_m)
+    return float(a[ok].max()) if ok.any() else None
 
 
-def ends_in_missing_depth(depth_m: npt.NDArray[np.floating], fine: OrientedBox, min_depth_m: float,
-                          max_depth_m: float, margin_px: float = BORDER_MARGIN_PX, *, fx_px: float = 0.0,
-                          baseline_m: float = 0.0, depth_at_m: float = 0.0) -> bool:
-    """Whether an end of the refined box lies at the inner edge of a no-depth band (``no_depth_bands_px``)
-    of the image edge it points to: the sleeve may go on inside the band, unseen by the depth camera, and
-    then its centre and length are those of the part with depth. Only the edge each end points to counts
-    (a sleeve beside a band is not cut by it), and only a band of whole columns / rows without depth (far
-    or missing ground beyond a sleeve leaves its conductor's depth in them). The left band is taken at the
-    sleeve's depth ``depth_at_m`` (``left_band_edge_px``: a stereo camera's band is wider for near
-    surfaces) when ``fx_px`` and ``baseline_m`` are given."""
-    bands = no_depth_bands_px(depth_m, min_depth_m, max_depth_m)
+def depth_edges_px(depth_m: npt.NDArray[np.floating], intrinsics: CameraIntrinsics, loc: LocalizationConfig,
+                   depth_at_m: float, cap: bool = True) -> tuple[float, float, float, float] | None:
+    """(u_left, v_top, u_right, v_bottom): where the depth camera stops seeing a surface ``depth_at_m`` away,
+    in colour pixel-centre coordinates (the image itself spans -0.5 .. W - 0.5); None when no pixel has
+    valid depth.
+
+    Aligned depth has no data in bands along the colour image's edges (``no_depth_bands_px`` measures them
+    as whole columns / rows without depth). A stereo camera's left band (the left imager is the reference;
+    the right one, ``stereo_baseline_m`` to its right, cannot see there) is ``fx * (B - t) / Z`` wider for a
+    surface Z away, and its right edge ``fx * t / Z`` nearer, with the colour camera ``t =
+    depth_to_color_x_m`` right of the left imager (D455: B 95 mm, t 59 mm). The measured bands belong to the
+    farthest surface in their first column with depth, so each edge is moved from there to ``depth_at_m``
+    (never narrower than the band at that depth). A band wider than the narrowest depth field of view
+    allows (``depth_min_fov_deg``, at ``min_depth_m``) is not the camera's but a frame with depth on few
+    surfaces (far ground, only the sleeve itself): with ``cap`` it is capped there."""
+    bands = no_depth_bands_px(depth_m, loc.min_depth_m, loc.max_depth_m)
     if bands is None:
-        return True
+        return None
     left, top, right, bottom = bands
-    left_edge = left_band_edge_px(depth_m, left, min_depth_m, max_depth_m, fx_px, baseline_m, depth_at_m)
     H, W = depth_m.shape
+    K = intrinsics
+    z = max(float(depth_at_m), 1e-3)
+    c_l = max(0.0, loc.stereo_baseline_m - loc.depth_to_color_x_m)
+    c_r = max(0.0, loc.depth_to_color_x_m)
+    u_left, u_right = -0.5, W - 0.5
+    v_top, v_bottom = -0.5, H - 0.5
+    if left:
+        zf = _far_depth(depth_m, left, None, loc.min_depth_m, loc.max_depth_m) or z
+        u_left = left - 0.5 + max(0.0, K.fx_px * c_l * (1.0 / z - 1.0 / zf))
+    if right:
+        zf = _far_depth(depth_m, W - 1 - right, None, loc.min_depth_m, loc.max_depth_m) or z
+        u_right = W - 0.5 - right - max(0.0, K.fx_px * c_r * (1.0 / z - 1.0 / zf))
+    if top:
+        v_top = top - 0.5
+    if bottom:
+        v_bottom = H - 0.5 - bottom
+    if not cap:
+        return u_left, v_top, u_right, v_bottom
+    # the widest bands the camera's field of view allows (at this depth)
+    th = math.tan(math.radians(loc.depth_min_fov_deg[0]) / 2.0)
+    tv = math.tan(math.radians(loc.depth_min_fov_deg[1]) / 2.0)
+    u_left = min(u_left, max(-0.5, K.cx_px + K.fx_px * (-th + c_l / z)))
+    u_right = max(u_right, min(W - 0.5, K.cx_px + K.fx_px * (th - c_r / z)))
+    v_top = min(v_top, max(-0.5, K.cy_px - K.fy_px * tv))
+    v_bottom = max(v_bottom, min(H - 0.5, K.cy_px + K.fy_px * tv))
+    return u_left, v_top, u_right, v_bottom
+
+
+def in_no_depth_band(depth_m: npt.NDArray[np.floating], fine: OrientedBox, intrinsics: CameraIntrinsics,
+                     loc: LocalizationConfig, depth_at_m: float, margin_px: float = BORDER_MARGIN_PX) -> bool:
+    """Whether the refined box reaches within ``margin_px`` of where the depth camera stops seeing a surface
+    at the sleeve's depth (``depth_edges_px``): there the sleeve may go on unseen by the depth camera, and
+    its depth fit would end, or be pushed sideways, short of the sleeve. Every corner counts, so an oblique
+    sleeve cut by a band, or one lying along a band and overlapping it, is caught as well as one pointing
+    into it."""
+    edges = depth_edges_px(depth_m, intrinsics, loc, depth_at_m)
+    if edges is None:
+        return True
+    u_left, v_top, u_right, v_bottom = edges
+    c = fine.corners_px()
+    if not np.isfinite(c).all():
+        return True
+    return bool(c[:, 0].min() <= u_left + margin_px or c[:, 0].max() >= u_right - margin_px
+                or c[:, 1].min() <= v_top + margin_px or c[:, 1].max() >= v_bottom - margin_px)
+
+
+def end_in_no_depth_band(depth_m: npt.NDArray[np.floating], fine: OrientedBox, intrinsics: CameraIntrinsics,
+                         loc: LocalizationConfig, depth_at_m: float, margin_px: float = BORDER_MARGIN_PX) -> bool:
+    """Whether an end of the refined box lies within ``margin_px`` of a band without depth *of the image edge it
+    points to*, taking every band as measured (``depth_edges_px`` without the field-of-view cap). For a box
+    the detector sees reaching the image edge, whatever the camera model says: only the edge an end points
+    to counts, since far or missing ground beside a sleeve leaves only its conductor's depth in whole
+    columns along it."""
+    edges = depth_edges_px(depth_m, intrinsics, loc, depth_at_m, cap=False)
+    if edges is None:
+        return True
+    u_left, v_top, u_right, v_bottom = edges
     c, s = math.cos(fine.angle_rad), math.sin(fine.angle_rad)
     for sign in (-1.0, 1.0):
         u = fine.cx_px + sign * c * fine.length_px / 2.0
         v = fine.cy_px + sign * s * fine.length_px / 2.0
         du, dv = sign * c, sign * s  # outward along the axis
-        if ((du < -1e-6 and left and u <= left_edge - 0.5 + margin_px)
-                or (du > 1e-6 and right and u >= W - 0.5 - right - margin_px)
-                or (dv < -1e-6 and top and v <= top - 0.5 + margin_px)
-                or (dv > 1e-6 and bottom and v >= H - 0.5 - bottom - margin_px)):
+        if ((du < -1e-6 and u <= u_left + margin_px) or (du > 1e-6 and u >= u_right - margin_px)
+                or (dv < -1e-6 and v <= v_top + margin_px) or (dv > 1e-6 and v >= v_bottom - margin_px)):
             return True
     return False
 
@@ -198,11 +247,13 @@ def observe(frame: RGBDFrame, box: OrientedBox, vehicle_state: VehicleState, cfg
             ) -> SleeveObservation | None:
     """One frame's sleeve observation in local NED from a coarse detector box; None when the sleeve is cut by
     the image edge (the detector's centre outside the image, or the refined box within ``BORDER_MARGIN_PX``
-    of the edge: its centre and length would be those of the visible part; or a refined end at the inner
-    edge of a band without depth along the image edge it points to (``ends_in_missing_depth``): aligned
-    depth has no data in a band along the colour image's edges, wider on the left for a near sleeve
-    (``localization.stereo_baseline_m``), so the depth fit of a sleeve that runs into it ends short of the
-    sleeve's end, whether or not the sleeve reaches the image edge), when the depth does not
+    of the edge: its centre and length would be those of the visible part; or the refined box within
+    ``BORDER_MARGIN_PX`` of a band without depth (``in_no_depth_band``): aligned depth has no data in bands
+    along the colour image's edges, wider for a near sleeve on a stereo camera, so the depth fit of a
+    sleeve that runs into one ends, or is pushed sideways, short of the sleeve, whether or not the sleeve
+    reaches the image edge; where the detector's box reaches the image edge, an end at any band it points
+    into counts, even one wider than the depth camera's field of view explains: ``end_in_no_depth_band``),
+    when the depth does not
     refine the box (the depth there does not show a whole sleeve: no estimate rather than one from the
     detector's box alone), when there is no usable depth at the sleeve, or when its measured size is
     implausible (outside half / 1.5x the configured ranges).
@@ -220,9 +271,11 @@ def observe(frame: RGBDFrame, box: OrientedBox, vehicle_state: VehicleState, cfg
     dist = sleeve_distance(frame.depth_m, ref.box, intr, loc)
     if dist is None:
         return None
-    if ends_in_missing_depth(frame.depth_m, ref.box, loc.min_depth_m, loc.max_depth_m, fx_px=intr.fx_px,
-                             baseline_m=loc.stereo_baseline_m, depth_at_m=dist.distance_m):
+    if in_no_depth_band(frame.depth_m, ref.box, intr, loc, dist.distance_m):
         return None
+    if box.touches_border(intr.width_px, intr.height_px, BORDER_MARGIN_PX) and end_in_no_depth_band(
+            frame.depth_m, ref.box, intr, loc, dist.distance_m):
+        return None  # the colour shows the sleeve going on to the edge: any band it points into may hide it
     R_body_cam = np.asarray(cfg.camera.R_body_cam, dtype=np.float64)
     t_body_cam = np.asarray(cfg.camera.t_body_cam_m, dtype=np.float64)
     fine = ref.box

@@ -8,8 +8,8 @@ horizontal conductors (long cylinders), and sleeves (finite metallic cylinders c
 Depth error model (``DepthModel``): noise sigma = k * Z^2 (k = 0.005 /m gives 2 % RMS at 4 m), part white and
 part spatially correlated, no data below ``min_depth_m`` or beyond ``max_depth_m``, dropouts on thin
 surfaces (projected diameter below a few pixels), on specular highlights, at depth edges, and speckle, and
-none outside the depth camera's field of view (the bands along the image edges, the left one wider for near
-surfaces: ``DepthModel.depth_hfov_deg``).
+none outside the depth camera's field of view (the bands along the image edges, the left and right ones wider
+for near surfaces: ``DepthModel.depth_hfov_deg``).
 Image effects: exposure gain, Gaussian blur, colour noise, fog.
 
 Ground truth per sleeve: the minimum-area rectangle of its *visible* silhouette (``OrientedBox``), the visible
@@ -85,14 +85,18 @@ class DepthModel:
     specular_dropout: float = 0.5
     edge_dropout: float = 0.35
     speckle_dropout: float = 0.01
-    # Where aligned depth has no data at all (D455 datasheet: depth FOV 87 x 58 deg against the colour
-    # stream's 90 deg across; the left imager is the stereo reference, so a point the right imager cannot
-    # see, left of ``-tan(hfov/2) + baseline / Z`` in normalised x, has no depth: the "left invalid band",
-    # ``fx * baseline / Z`` px wide). Colour and depth cameras are taken as co-located. None: depth
-    # everywhere (the camera's own FOV).
+    # Where aligned depth has no data at all. D455 datasheet: depth FOV 87 x 58 deg against the colour
+    # stream's 90 deg across. The left imager is the stereo reference, so a point the right imager
+    # (``stereo_baseline_m`` to its right) cannot see has no depth: the "left invalid band", left of
+    # normalised x = -tan(hfov/2) + baseline / Z in the left imager. The colour camera sits
+    # ``color_offset_m`` right of the left imager (realsense-ros's D455 description: 59 mm), so after
+    # aligning depth to colour (x_colour = x_left - offset / Z) the left band's inner edge lies at
+    # -tan(hfov/2) + (baseline - offset) / Z and the right one at tan(hfov/2) - offset / Z. (The occlusion
+    # shadows that parallax casts behind near objects are not modelled.) None: depth everywhere.
     depth_hfov_deg: float | None = 87.0
     depth_vfov_deg: float | None = 58.0
     stereo_baseline_m: float = 0.095
+    color_offset_m: float = 0.059
 
 
 @dataclass(frozen=True)
@@ -327,7 +331,7 @@ class Renderer:
 
     def _outside_depth_fov(self, z: F32) -> npt.NDArray[np.bool_]:
         """Pixels the depth camera does not see (``DepthModel.depth_hfov_deg`` etc.): the bands along the
-        colour image's edges, and the left invalid band, wider for nearer surfaces (no random draw)."""
+        colour image's edges, the left and right ones wider for nearer surfaces (no random draw)."""
         dm = self.depth_model
         H, W = z.shape
         out = np.zeros((H, W), bool)
@@ -338,8 +342,9 @@ class Renderer:
         if dm.depth_hfov_deg is not None:
             th = math.tan(math.radians(dm.depth_hfov_deg) / 2)
             with np.errstate(divide="ignore"):
-                shadow = np.where(z > 0, np.float32(dm.stereo_baseline_m) / z, np.float32(0.0))
-            out |= (xn > th) | (xn < -th + shadow)
+                inv_z = np.where(z > 0, np.float32(1.0) / z, np.float32(0.0))
+            out |= ((xn < -th + np.float32(dm.stereo_baseline_m - dm.color_offset_m) * inv_z)
+                    | (xn > th - np.float32(dm.color_offset_m) * inv_z))
         return out
 
     # ------------------------------------------------------------------------------------------- render
