@@ -57,3 +57,21 @@ def test_target_lost_mid_approach_holds_then_aborts_and_climbs(tmp_path: Path):
     assert final_height_m >= cfg.guidance.abort_climb_m - 0.15
     assert final_height_m >= height_at_abort_m - 0.05
     assert "IDLE" in names[names.index("ABORT"):]  # handed back after the abort
+
+
+def test_a_docked_vehicle_holds_on_a_drifting_gnss_estimate(tmp_path: Path):
+    """PX4's GNSS estimate wanders (0.3 m one-sigma, 60 s, the estimator scenario's GNSS runs): the sleeve
+    drifts in the local frame while the vehicle holds over it. A jump reference fixed at identification, or a
+    tracker that assumes a near-static local frame, took that drift for a jump or gated the sleeve out, and
+    the hold aborted."""
+    path = tmp_path / "drift.yaml"
+    path.write_text(yaml.safe_dump({"runs": [{
+        "name": "drift", "sleeve": {"position_ned_m": [-14.5, 14.5, -11.1], "yaw_deg": 90},
+        "start": {"position_ned_m": [-14.5, 15.5, -15.5], "yaw_deg": 30},
+        "estimate_error": {"horizontal_m": 0.3, "vertical_m": 0.1, "tau_s": 60, "yaw_deg": 2.0},
+        "hold_s": 40, "seed": 5, "timeout_s": 90}]}))
+    result = asyncio.run(run_scenario(load_scenario(str(path)), Config(), "oracle"))
+    (r,) = result.runs
+    assert r.success, r.states
+    assert r.hold_s >= 39.9 and r.hold_max_error_m is not None and r.hold_max_error_m < 0.1, r
+    assert all(abs(e) <= 0.05 for e in r.error_m.values()), r.error_m

@@ -148,7 +148,7 @@ def test_the_vehicle_flies_its_estimate_so_the_truth_is_off_by_the_estimators_er
 
 
 def test_the_estimator_bias_wanders_with_its_sigma_and_correlation_time() -> None:
-    err = EstimateError(horizontal_m=0.2, vertical_m=0.05, tau_s=5.0)
+    err = EstimateError(horizontal_m=0.2, vertical_m=0.05, tau_s=5.0, smoothing_s=0.0)
     samples = []
     for seed in range(6):
         v = KinematicVehicle((0.0, 0.0, -10.0), 0.0, seed=seed, estimate_error=err)
@@ -180,7 +180,7 @@ def test_a_scenario_run_gives_its_vehicle_the_estimator_error() -> None:
                       "estimate_error": {"horizontal_m": 0.1, "vertical_m": 0.02, "tau_s": 20, "yaw_deg": 1.5}}]}
     run = parse_scenario(data, "t", "t.yaml").runs[0]
     v = vehicle_for_run(run)
-    assert v.estimate_error == EstimateError(0.1, 0.02, 20.0, 1.5)
+    assert v.estimate_error == EstimateError(0.1, 0.02, 20.0, 1.5, 5.0)
     assert v.true_pose()[0] == (0.0, 0.0, -12.0)
     assert v.estimate()[0] != v.true_pose()[0]
 
@@ -188,6 +188,7 @@ def test_a_scenario_run_gives_its_vehicle_the_estimator_error() -> None:
 @pytest.mark.parametrize(("err", "where"), [
     ({"yaw_deg": -1}, "runs[0].estimate_error.yaw_deg"),
     ({"tau_s": 0}, "runs[0].estimate_error.tau_s"),
+    ({"smoothing_s": -1}, "runs[0].estimate_error.smoothing_s"),
     ({"bias_m": 0.1}, "runs[0].estimate_error.bias_m: unknown key"),
     ([0.1], "runs[0].estimate_error: expected a mapping"),
 ])
@@ -198,3 +199,27 @@ def test_a_bad_estimator_error_names_its_key(err: object, where: str) -> None:
                       "estimate_error": err}]}
     with pytest.raises(ScenarioError, match=re.escape(where)):
         parse_scenario(data, "t", "runs")
+
+
+def test_the_smoothed_estimator_bias_moves_little_within_a_second() -> None:
+    """The EKF blends the GNSS error in over seconds: with the lag, a 0.3 m / 60 s bias moves about 1 cm in a
+    second (5 cm without it), while its spread over minutes stays."""
+    steps = {}
+    spread = {}
+    for lag in (0.0, 5.0):
+        d1, vals = [], []
+        for seed in range(4):
+            v = KinematicVehicle((0.0, 0.0, -10.0), 0.0, seed=seed,
+                                 estimate_error=EstimateError(horizontal_m=0.3, tau_s=60.0, smoothing_s=lag))
+            prev = np.asarray(v.position_bias_m)
+            for _ in range(300):
+                v.step(1.0)
+                b = np.asarray(v.position_bias_m)
+                d1.append(b[0] - prev[0])
+                vals.append(b[0])
+                prev = b
+        steps[lag] = float(np.std(d1))
+        spread[lag] = float(np.std(vals))
+    assert steps[0.0] == pytest.approx(0.3 * math.sqrt(2.0 / 60.0), rel=0.2)
+    assert steps[5.0] < 0.4 * steps[0.0]
+    assert spread[5.0] == pytest.approx(spread[0.0], rel=0.35)

@@ -54,6 +54,9 @@ def _table(result: Any) -> str:
         lines.append(f"{r.name}: detector {r.detector_fps:.1f} fps (mean inference {r.mean_infer_ms:.1f} ms), "
                      f"setpoints {r.setpoint_rate_hz:.1f} Hz, frame-to-setpoint p50 {p50} ms p99 {p99} ms "
                      f"(from the render instant p99 {c99} ms), {r.frames_processed}/{r.frames} frames processed")
+        if r.hold_max_error_m is not None:
+            lines.append(f"{r.name}: held {r.hold_s:.1f} s after docking, the true docking point at most "
+                         f"{r.hold_max_error_m:.3f} m from the ideal")
     return "\n".join(lines)
 
 

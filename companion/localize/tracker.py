@@ -5,8 +5,8 @@ variance: a line's heading is defined modulo pi, and doubling it makes it an ord
 innovations are wrapped once and 89 deg and -89 deg average to 90 deg, not 0. Each axis is a scalar Kalman
 filter for a constant with a process noise: the sleeve is fixed in the world but not in PX4's local frame,
 which drifts with the vehicle's position estimate (``tracker_drift_m_per_sqrt_s``, 3 cm per sqrt(s): at
-1 cm a plain GNSS fix's drift outran the filter, its observations were gated out and the tracker re-seeded
-over and over, so a held approach never counted as docked; the ``estimator`` scenario). So the filter keeps
+1 cm a GNSS estimate that moves a few cm within a second outran the filter, its observations were gated out
+and the tracker re-seeded over and over, so a held approach never counted as docked). So the filter keeps
 listening and the reported sigma grows while no observation arrives.
 
 Measurement noise: ``tracker_meas_sigma_m`` scaled by ``max(1, (distance / 2 m)^2)`` (depth noise grows as

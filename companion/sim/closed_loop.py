@@ -7,8 +7,9 @@ Per run of a scenario, in one asyncio loop and in real time:
 - the daemon (``Daemon``): the shipped ONNX detector, localization, tracker, guidance and the MAVLink link;
 - a small ground station (``GcsClient``) that sends the arm command as an operator would, once the companion's
   heartbeat is seen.
-The run ends when the daemon reports the docked pose held (``HOLD`` + docked), when the approach ends
-(``IDLE`` after ``ABORT``), or at the run's timeout. The result is the design's JSON.
+The run ends when the daemon reports the docked pose held (``HOLD`` + docked; with the run's ``hold_s``, once
+it has held that much longer, the largest error of the true docking point over that hold reported), when the
+approach ends (``IDLE`` after ``ABORT``), or at the run's timeout. The result is the design's JSON.
 """
 
 from __future__ import annotations
@@ -71,6 +72,8 @@ class RunResult:
     sleeve_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     sleeve_yaw_deg: float = 0.0
     camera: str = ""  # the rendered camera: "WxH fx=..."
+    hold_s: float = 0.0  # how long the run held after docking (the run's hold_s when it succeeded)
+    hold_max_error_m: float | None = None  # the largest distance of the true docking point from the ideal then
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -156,12 +159,15 @@ async def _run_one(run: Run, cfg: Config, detector: BoxDetector | str, record_pa
     min_clear = math.inf
     t_arm: float | None = None
     t_hold: float | None = None
+    t_docked: float | None = None
+    hold_max_err = 0.0
+    hold_lost = False
     docked = False
     processed_at_arm = 0  # frames processed before the arm command: not in the detector rate
     t0 = time.monotonic()
 
     async def monitor() -> None:
-        nonlocal min_clear, t_arm, t_hold, docked, processed_at_arm
+        nonlocal min_clear, t_arm, t_hold, docked, processed_at_arm, t_docked, hold_max_err, hold_lost
         async with GcsClient(f"udpout:127.0.0.1:{port_gcs}") as gcs:
             # wait until the daemon sees frames, has processed one and sees the autopilot, as an operator would
             while not (daemon.ready.is_set() and daemon.stats.frames_processed > 0
@@ -187,9 +193,18 @@ async def _run_one(run: Run, cfg: Config, detector: BoxDetector | str, record_pa
                 seen_active |= st is not ApproachState.IDLE
                 if st is ApproachState.HOLD and t_hold is None:
                     t_hold = t
-                if daemon.guidance.memory.docked:
+                if t_docked is not None:
+                    if st is not ApproachState.HOLD:
+                        hold_lost = True
+                        break
+                    hold_max_err = max(hold_max_err, float(np.linalg.norm(pd - ideal)))
+                    if t - t_docked >= run.hold_s:
+                        break
+                elif daemon.guidance.memory.docked:
                     docked = True
-                    break
+                    t_docked = t
+                    if run.hold_s <= 0.0:
+                        break
                 if seen_active and st is ApproachState.IDLE:
                     break
                 await asyncio.sleep(0.02)
@@ -217,8 +232,10 @@ async def _run_one(run: Run, cfg: Config, detector: BoxDetector | str, record_pa
     ticks = np.diff(np.asarray(st.tick_times_s)) if len(st.tick_times_s) > 2 else np.array([])
     f2s = np.asarray(st.frame_to_setpoint_ms)
     c2s = np.asarray(st.capture_to_setpoint_ms)
+    held_s = (traj[-1][0] - t_docked) if (t_docked is not None and traj) else 0.0
+    held = docked and not hold_lost and held_s >= run.hold_s - 0.1
     return RunResult(
-        name=run.name, success=docked, final_state=daemon.state.name,
+        name=run.name, success=held, final_state=daemon.state.name,
         time_to_hold_s=t_hold, error_m={"x": float(err[0]), "y": float(err[1]), "z": float(err[2])},
         yaw_error_deg=yaw_err_deg, min_clearance_m=min_clear if math.isfinite(min_clear) else float("nan"),
         sim_time_s=dur, frames=st.frames, frames_processed=st.frames_processed,
@@ -235,6 +252,8 @@ async def _run_one(run: Run, cfg: Config, detector: BoxDetector | str, record_pa
         trajectory=traj, sleeve_ned_m=(float(sleeve[0]), float(sleeve[1]), float(sleeve[2])),
         sleeve_yaw_deg=run.sleeve.yaw_deg,
         camera=f"{renderer.K.width_px}x{renderer.K.height_px} fx={renderer.K.fx_px:.1f}",
+        hold_s=held_s if run.hold_s > 0.0 else 0.0,
+        hold_max_error_m=hold_max_err if (run.hold_s > 0.0 and t_docked is not None) else None,
     )
 
 

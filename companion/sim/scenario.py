@@ -54,12 +54,14 @@ class WindSpec:
 @dataclass(frozen=True)
 class EstimateErrorSpec:
     """The autopilot's state-estimate error (``vehicle.EstimateError``): position bias one-sigma per axis
-    (horizontal, vertical), its correlation time, and a constant heading error one-sigma."""
+    (horizontal, vertical), its correlation time, a constant heading error one-sigma, and the lag that
+    smooths the bias."""
 
     horizontal_m: float = 0.0
     vertical_m: float = 0.0
     tau_s: float = 30.0
     yaw_deg: float = 0.0
+    smoothing_s: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,7 @@ class Run:
     camera_stall_after_s: float | None = None  # fault injection: the synthetic camera stops delivering frames
     camera_stall_duration_s: float = 5.0
     estimate_error: EstimateErrorSpec = field(default_factory=EstimateErrorSpec)
+    hold_s: float = 0.0  # after docking, hold this long (the radiography job); the run must stay in HOLD
 
 
 @dataclass(frozen=True)
@@ -87,12 +90,12 @@ class Scenario:
 
 _KEYS = {
     "run": {"name", "sleeve", "conductor", "start", "wind", "seed", "timeout_s", "ground", "camera_tilt_deg",
-            "position_noise_m", "camera_stall_after_s", "camera_stall_duration_s", "estimate_error"},
+            "position_noise_m", "camera_stall_after_s", "camera_stall_duration_s", "estimate_error", "hold_s"},
     "sleeve": {"position_ned_m", "yaw_deg", "length_m", "diameter_m"},
     "conductor": {"diameter_m", "extra_offsets_m"},
     "start": {"position_ned_m", "yaw_deg"},
     "wind": {"mean_mps", "gust_mps"},
-    "estimate_error": {"horizontal_m", "vertical_m", "tau_s", "yaw_deg"},
+    "estimate_error": {"horizontal_m", "vertical_m", "tau_s", "yaw_deg", "smoothing_s"},
 }
 
 
@@ -154,7 +157,8 @@ def _run(d: Any, where: str, index: int) -> Run:
     est = EstimateErrorSpec(_num(e.get("horizontal_m", 0.0), f"{where}.estimate_error.horizontal_m", 0, 5),
                             _num(e.get("vertical_m", 0.0), f"{where}.estimate_error.vertical_m", 0, 5),
                             _num(e.get("tau_s", 30.0), f"{where}.estimate_error.tau_s", 0.1, 3600),
-                            _num(e.get("yaw_deg", 0.0), f"{where}.estimate_error.yaw_deg", 0, 30))
+                            _num(e.get("yaw_deg", 0.0), f"{where}.estimate_error.yaw_deg", 0, 30),
+                            _num(e.get("smoothing_s", 5.0), f"{where}.estimate_error.smoothing_s", 0, 600))
     seed = d.get("seed", index)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ScenarioError(f"{where}.seed: expected an integer >= 0, got {seed!r}")
@@ -174,7 +178,8 @@ def _run(d: Any, where: str, index: int) -> Run:
                _num(d.get("position_noise_m", 0.0), f"{where}.position_noise_m", 0, 1),
                None if d.get("camera_stall_after_s") is None
                else _num(d["camera_stall_after_s"], f"{where}.camera_stall_after_s", 0, 3600),
-               _num(d.get("camera_stall_duration_s", 5.0), f"{where}.camera_stall_duration_s", 0, 3600), est)
+               _num(d.get("camera_stall_duration_s", 5.0), f"{where}.camera_stall_duration_s", 0, 3600), est,
+               _num(d.get("hold_s", 0.0), f"{where}.hold_s", 0, 3600))
 
 
 def parse_scenario(data: Any, name: str, where: str) -> Scenario:

@@ -106,13 +106,16 @@ class WindModel:
 class EstimateError:
     """The autopilot's state-estimate error (PX4's EKF on GNSS): a position bias that wanders as a first-order
     Gauss-Markov process (stationary one-sigma ``horizontal_m`` on north and east, ``vertical_m`` down,
-    correlation time ``tau_s``) and a constant heading error (one-sigma ``yaw_deg``), drawn from the run's
-    seed. The default is no error."""
+    correlation time ``tau_s``) seen through a first-order lag of ``smoothing_s`` (the EKF blends the GNSS
+    error in over seconds, so the estimate is smooth in the short term: without the lag the process alone
+    moves 5 cm in a second at 0.3 m / 60 s), and a constant heading error (one-sigma ``yaw_deg``), drawn
+    from the run's seed. The default is no error."""
 
     horizontal_m: float = 0.0
     vertical_m: float = 0.0
     tau_s: float = 30.0
     yaw_deg: float = 0.0
+    smoothing_s: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -204,7 +207,8 @@ class KinematicVehicle:
         self._gust = np.zeros(3)
         ee = self.estimate_error
         self._bias_sigma = np.array([ee.horizontal_m, ee.horizontal_m, ee.vertical_m], dtype=np.float64)
-        self._bias = self._bias_sigma * self._err_rng.standard_normal(3)  # the process's stationary spread
+        self._bias_raw = self._bias_sigma * self._err_rng.standard_normal(3)  # the process's stationary spread
+        self._bias = self._bias_raw.copy()
         self._yaw_bias = math.radians(ee.yaw_deg) * float(self._err_rng.standard_normal())
         q = attitude_from_accel(np.zeros(3), yaw_rad)
         self._s = VehicleTruth(0.0, p_ned_m, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), wrap_pi(yaw_rad), 0.0, q)
@@ -258,8 +262,10 @@ class KinematicVehicle:
                 self._gust += -self._gust * (h / tau) + kick
             if h > 0.0 and self._bias_sigma.any():
                 tau_b = self.estimate_error.tau_s
-                self._bias += (-self._bias * (h / tau_b)
-                               + self._bias_sigma * math.sqrt(2.0 * h / tau_b) * self._err_rng.standard_normal(3))
+                self._bias_raw += (-self._bias_raw * (h / tau_b) + self._bias_sigma * math.sqrt(2.0 * h / tau_b)
+                                   * self._err_rng.standard_normal(3))
+                lag = self.estimate_error.smoothing_s
+                self._bias += (self._bias_raw - self._bias) * (min(1.0, h / lag) if lag > 0.0 else 1.0)
             self._s = step_dynamics(self._s, self._true_target(), self.limits, self.wind_now(), h)
 
     def truth(self) -> VehicleTruth:
@@ -635,5 +641,6 @@ def vehicle_for_run(run: Run, limits: VehicleLimits | None = None) -> KinematicV
     return KinematicVehicle(run.start.position_ned_m, math.radians(run.start.yaw_deg), limits=limits,
                             wind=WindModel(run.wind.mean_mps, run.wind.gust_mps),
                             position_noise_m=run.position_noise_m, seed=run.seed,
-                            estimate_error=EstimateError(e.horizontal_m, e.vertical_m, e.tau_s, e.yaw_deg))
+                            estimate_error=EstimateError(e.horizontal_m, e.vertical_m, e.tau_s, e.yaw_deg,
+                                                         e.smoothing_s))
 
