@@ -99,9 +99,10 @@ class LocalizationConfig:
     tracker_meas_sigma_m: float = _f(0.03, 0.0001, 10.0, doc="base per-observation position noise")
     tracker_meas_sigma_yaw_deg: float = _f(2.0, 0.01, 90.0)
     tracker_reset_after_rejects: int = _f(15, 1, 1000, doc="consecutive rejected observations before re-init")
-    tracker_drift_m_per_sqrt_s: float = _f(0.03, 0.0, 1.0, doc="process noise of the sleeve's position in the "
+    tracker_drift_m_per_sqrt_s: float = _f(0.01, 0.0, 1.0, doc="process noise of the sleeve's position in the "
                                            "local frame, which moves as PX4's position estimate drifts (a "
-                                           "random walk, m per sqrt(s)): 0.03 follows a plain GNSS fix")
+                                           "random walk, m per sqrt(s)); more follows a rougher estimate, but "
+                                           "the sleeve far away is confident later and less long unseen")
     expected_length_m: tuple[float, ...] = _f((0.2, 2.0), length=2, doc="plausible sleeve length range, m")
     expected_diameter_m: tuple[float, ...] = _f((0.01, 0.2), length=2, doc="plausible sleeve diameter range, m")
     stereo_baseline_m: float = _f(0.095, 0.0, 1.0, doc="the depth camera's stereo baseline, from the left "
@@ -146,6 +147,11 @@ class GuidanceConfig:
                                      "estimate at most this fast (the drift of PX4's position estimate moves the "
                                      "sleeve in the local frame); 0: it never moves")
     max_target_drift_dps: float = _f(0.5, 0.0, 10.0, doc="the same for the sleeve's yaw (heading drift)")
+    max_target_drift_h_m: float = _f(0.5, 0.0, 5.0, doc="in all, that sleeve follows the estimate at most this far "
+                                     "horizontally from where it was identified")
+    max_target_drift_v_m: float = _f(0.1, 0.0, 1.0, doc="and at most this far up or down (the clearance above "
+                                     "the real sleeve: dock_height_m less this less max_target_jump_m)")
+    max_target_drift_yaw_deg: float = _f(5.0, 0.0, 45.0, doc="and its yaw at most this far")
     position_tolerance_m: float = _f(0.05, 0.005, 2.0)
     yaw_tolerance_deg: float = _f(2.0, 0.1, 45.0)
     hold_time_s: float = _f(2.0, 0.0, 60.0)

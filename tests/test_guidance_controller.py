@@ -10,6 +10,7 @@ import itertools
 import math
 from dataclasses import dataclass, field
 
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -810,7 +811,7 @@ def test_a_slow_drift_of_the_estimate_is_followed_while_docked_and_never_taken_f
     rate = 0.8 * CFG.max_target_drift_mps
     t0 = f.now
     p = SLEEVE
-    for _ in range(round(30.0 * CFG.rate_hz)):  # 30 s: 1.2 m of drift, four times the jump limit
+    for _ in range(round(18.0 * CFG.rate_hz)):  # 18 s: 0.72 m of drift, over twice the jump limit
         dt = (f.now - t0) * 1e-9
         p = (SLEEVE[0] + rate * dt * 0.6, SLEEVE[1] + rate * dt * 0.8, SLEEVE[2])
         out = f.tick(est=estimate(f.now, p=p))
@@ -822,19 +823,29 @@ def test_a_slow_drift_of_the_estimate_is_followed_while_docked_and_never_taken_f
     assert math.hypot(sp.p_ned_m[0] - p[0], sp.p_ned_m[1] - p[1]) < 0.02  # still docked over the sleeve
 
 
+KINDS = st.sampled_from(["ok", "ok", "ok", "none", "nan", "unconfident"])
+
+
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(st.tuples(st.floats(-0.6, 0.6), st.floats(-0.6, 0.6), st.floats(-0.3, 0.3),
-                          st.floats(-0.4, 0.4), st.booleans()), min_size=1, max_size=60))
-def test_the_jump_reference_moves_no_faster_than_the_drift_limits_and_not_at_all_while_the_target_is_lost(
-    offsets: list[tuple[float, float, float, float, bool]]
+                          st.floats(-0.4, 0.4), KINDS, st.integers(1, 3)), min_size=1, max_size=60))
+def test_the_jump_reference_moves_no_faster_or_further_than_the_drift_limits_and_not_while_the_target_is_lost(
+    offsets: list[tuple[float, float, float, float, str, int]]
 ) -> None:
     f = _docked_flight()
-    for dx, dy, dz, dyaw, seen in offsets:
+    origin = f.g.memory.identified_first
+    assert origin is not None
+    for dx, dy, dz, dyaw, kind, ticks in offsets:
         before = f.g.memory.identified
         assert before is not None
         t_prev = f.g.memory.t_last_tick_ns
-        est = estimate(f.now, p=(SLEEVE[0] + dx, SLEEVE[1] + dy, SLEEVE[2] + dz), yaw=SLEEVE_YAW + dyaw)
-        out = f.tick(est=est if seen else None)
+        est = estimate(f.now, p=(SLEEVE[0] + dx, SLEEVE[1] + dy, SLEEVE[2] + dz), yaw=SLEEVE_YAW + dyaw,
+                       confident=kind != "unconfident")
+        if kind == "nan":
+            est = dataclasses.replace(est, p_ned_m=(math.nan, est.p_ned_m[1], est.p_ned_m[2]))
+        seen = kind == "ok"
+        f.now += (ticks - 1) * DT_NS  # irregular tick spacing
+        out = f.tick(est=None if kind == "none" else est)
         after = out.memory.identified
         if out.state not in (S.POSITION_ADJUST, S.ALTITUDE_ADJUST, S.HOLD):
             break
@@ -846,3 +857,56 @@ def test_the_jump_reference_moves_no_faster_than_the_drift_limits_and_not_at_all
         assert turned <= math.radians(CFG.max_target_drift_dps) * dt + 1e-12
         if not seen or any("lost" in n for n in out.notes) or out.memory.t_target_lost_since_ns is not None:
             assert after == before  # a lost target never moves the reference
+        assert math.hypot(after.p_ned_m[0] - origin.p_ned_m[0],
+                          after.p_ned_m[1] - origin.p_ned_m[1]) <= CFG.max_target_drift_h_m + 1e-9
+        assert abs(after.p_ned_m[2] - origin.p_ned_m[2]) <= CFG.max_target_drift_v_m + 1e-9
+        assert abs(wrap_half_pi(after.yaw_rad - origin.yaw_rad)) <= math.radians(CFG.max_target_drift_yaw_deg) + 1e-9
+
+
+@pytest.mark.parametrize(("v_mps", "axis"), [((0.0, 0.0, 0.045), "down"), ((0.0, 0.045, 0.0), "east")])
+def test_a_slowly_walking_estimate_is_followed_no_further_than_the_total_drift_limits_then_aborts(
+    v_mps: tuple[float, float, float], axis: str
+) -> None:
+    """An estimate sinking (or sliding) at 0.045 m/s, under the drift rate: followed without a limit in all,
+    the commanded height above the real sleeve went from 1.0 m to 0.10 m in 20 s and below it after 30 s."""
+    f = _docked_flight()
+    docked = f.log[-1].setpoint
+    assert docked is not None
+    t0 = f.now
+    outs = []
+    for _ in range(round(60.0 * CFG.rate_hz)):
+        dt = (f.now - t0) * 1e-9
+        p = (SLEEVE[0] + v_mps[0] * dt, SLEEVE[1] + v_mps[1] * dt, SLEEVE[2] + v_mps[2] * dt)
+        out = f.tick(est=estimate(f.now, p=p))
+        outs.append(out)
+        if out.state is S.IDLE:
+            break  # aborted and handed back
+        sp = out.setpoint
+        assert sp is not None
+        # above the real sleeve by at least the docking height less the two allowances
+        assert SLEEVE[2] - sp.p_ned_m[2] >= (CFG.dock_height_m - CFG.max_target_drift_v_m
+                                              - CFG.max_target_jump_m - 1e-6)
+        assert math.hypot(sp.p_ned_m[0] - docked.p_ned_m[0], sp.p_ned_m[1] - docked.p_ned_m[1]) <= (
+            CFG.max_target_drift_h_m + CFG.max_target_jump_m + 1e-6)
+    assert any("jumped" in n for o in outs for n in o.notes)
+    assert S.ABORT in {o.state for o in outs}
+
+
+def test_a_slowly_turning_estimate_is_followed_no_further_than_the_total_yaw_limit() -> None:
+    f = _docked_flight()
+    docked = f.log[-1].setpoint
+    assert docked is not None
+    t0 = f.now
+    outs = []
+    for _ in range(round(60.0 * CFG.rate_hz)):
+        dt = (f.now - t0) * 1e-9
+        out = f.tick(est=estimate(f.now, yaw=SLEEVE_YAW + math.radians(0.45) * dt))
+        outs.append(out)
+        if out.state is S.IDLE:
+            break
+        sp = out.setpoint
+        assert sp is not None
+        # from the sleeve's yaw as identified (the docking heading is along the sleeve, modulo pi)
+        assert math.degrees(abs(wrap_half_pi(sp.yaw_rad - SLEEVE_YAW))) <= (
+            CFG.max_target_drift_yaw_deg + CFG.max_target_jump_deg + 0.01)  # + a tick of turn
+    assert S.ABORT in {o.state for o in outs}

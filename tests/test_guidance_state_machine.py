@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from companion.config import GuidanceConfig
 from companion.domain import ApproachState, AutopilotStatus, SleeveEstimate, VehicleState
+from companion.geometry import wrap_half_pi
 from companion.guidance.state_machine import (
     OFFBOARD_ACCEPT_TIMEOUT_S,
     GuidanceInputs,
@@ -531,3 +532,35 @@ def test_the_mode_request_window_is_50_ms_or_a_tick_and_a_half() -> None:
         inputs = GuidanceInputs(t_state_entered_ns=NOW, autopilot=ap(now=now - round(age_s * SEC), mode=POSCTL),
                                 vehicle=vehicle(now=now), arm_p_ned_m=ARM_P, arm_mode=(POSCTL, 0))
         assert should_request_offboard(S.HOVER_IDENTIFY, inputs, now, CFG) is asked
+
+
+def _sleeve_at(p: tuple[float, float, float], yaw: float) -> SleeveEstimate:
+    return SleeveEstimate(0, p, yaw, (0.01, 0.01, 0.01), 0.01, 20, 0, True)
+
+
+def test_follow_approached_moves_at_the_drift_rate_within_the_total_limits() -> None:
+    from companion.guidance.state_machine import follow_approached
+
+    origin = _sleeve_at((0.0, 0.0, -10.0), math.pi / 2 - 0.01)  # near the +-pi/2 wrap
+    dt = 0.02
+    # a step toward a far estimate: straight at it, max_target_drift_mps * dt long
+    r = follow_approached(origin, _sleeve_at((3.0, 4.0, -10.0), origin.yaw_rad), dt, CFG, origin)
+    assert r.p_ned_m == pytest.approx((0.6 * 0.05 * dt, 0.8 * 0.05 * dt, -10.0))
+    # a near estimate is reached in one step
+    near = _sleeve_at((0.0005, 0.0, -10.0), origin.yaw_rad)
+    assert follow_approached(origin, near, dt, CFG, origin).p_ned_m == near.p_ned_m
+    # yaw across the wrap: toward -pi/2 + 0.01 is 0.02 rad the short way, one step of max_target_drift_dps
+    r = follow_approached(origin, _sleeve_at(origin.p_ned_m, -math.pi / 2 + 0.01), dt, CFG, origin)
+    assert wrap_half_pi(r.yaw_rad - origin.yaw_rad) == pytest.approx(math.radians(CFG.max_target_drift_dps) * dt)
+    # the totals: however long it follows, never beyond the limits from the origin
+    ref = origin
+    far = _sleeve_at((5.0, 5.0, -8.0), origin.yaw_rad + 0.5)
+    for _ in range(20000):
+        ref = follow_approached(ref, far, 0.05, CFG, origin)
+    assert math.hypot(ref.p_ned_m[0], ref.p_ned_m[1]) == pytest.approx(CFG.max_target_drift_h_m)
+    assert ref.p_ned_m[2] == pytest.approx(-10.0 + CFG.max_target_drift_v_m)
+    assert abs(wrap_half_pi(ref.yaw_rad - origin.yaw_rad)) == pytest.approx(math.radians(CFG.max_target_drift_yaw_deg))
+    # no time, no move; and without an origin the reference's own pose bounds it
+    for still in (follow_approached(origin, far, 0.0, CFG, origin), follow_approached(origin, far, -1.0, CFG)):
+        assert still.p_ned_m == origin.p_ned_m
+        assert still.yaw_rad == pytest.approx(origin.yaw_rad, abs=1e-12)

@@ -31,7 +31,7 @@ def noisy_stream(rng: np.random.Generator, n: int, p0: tuple[float, float, float
         yield obs(t0 + 0.05 * i, p, yaw0 + math.radians(rng.normal(0.0, sigma_yaw_deg)))
 
 
-@pytest.mark.parametrize("drift", [0.01, CFG.tracker_drift_m_per_sqrt_s])
+@pytest.mark.parametrize("drift", [CFG.tracker_drift_m_per_sqrt_s, 0.03])
 def test_tracker_converges_on_a_static_sleeve_and_becomes_confident(drift: float) -> None:
     rng = np.random.default_rng(0)
     cfg = replace(CFG, tracker_drift_m_per_sqrt_s=drift)
@@ -176,12 +176,12 @@ def test_gates_tells_the_tracked_sleeve_from_another_without_changing_the_state(
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_tracker_follows_the_drift_of_the_local_frame_without_rejecting_the_sleeve(seed: int) -> None:
-    """The sleeve is fixed in the world; PX4's GNSS position estimate wanders (here a Gauss-Markov bias of
-    0.3 m one-sigma, 60 s correlation time, as the ``estimator`` scenario's GNSS runs), so it moves in the
-    local frame. At 1 cm per sqrt(s) of process noise the filter lagged, gated the sleeve's observations out
-    and re-seeded over and over."""
+    """The sleeve is fixed in the world; PX4's GNSS position estimate wanders (here a rough Gauss-Markov bias of
+    0.3 m one-sigma, 60 s correlation time, without the EKF's smoothing: it moves ~5 cm in a second), so it
+    moves in the local frame. At the default 1 cm per sqrt(s) of process noise the filter lags, gates the
+    sleeve's observations out and re-seeds over and over; the key set to 3 cm follows it."""
     rng = np.random.default_rng(seed)
-    tr = SleeveTracker(CFG)
+    tr = SleeveTracker(replace(CFG, tracker_drift_m_per_sqrt_s=0.03))
     p0 = np.array([5.0, -3.0, -11.1])
     bias = np.zeros(3)
     dt, sigma, tau = 0.05, np.array([0.3, 0.3, 0.1]), 60.0
@@ -195,3 +195,17 @@ def test_tracker_follows_the_drift_of_the_local_frame_without_rejecting_the_slee
     assert est is not None and est.confident
     assert accepted >= 0.97 * n
     assert np.linalg.norm(np.asarray(est.p_ned_m) - (p0 + bias)) < 0.04
+
+
+def test_a_sleeve_seen_from_the_hover_identify_range_becomes_confident() -> None:
+    """Refined observations of a static sleeve 4-7 m away at 15 frames/s: the tracker must become confident
+    with the default process noise (at 3 cm per sqrt(s) one 7 m away never did)."""
+    for distance_m in (4.0, 7.0):
+        rng = np.random.default_rng(3)
+        tr = SleeveTracker(CFG)
+        p0 = (5.0, -3.0, -11.1)
+        for i in range(60):
+            p = tuple(float(v) for v in np.asarray(p0) + rng.normal(0.0, 0.02 * (distance_m / 2) ** 2, 3))
+            tr.update(obs(i / 15.0, p, 0.3, distance_m=distance_m))
+        est = tr.estimate(int(59 / 15.0 * 1e9))
+        assert est is not None and est.confident, (distance_m, est)

@@ -223,3 +223,18 @@ def test_the_smoothed_estimator_bias_moves_little_within_a_second() -> None:
     assert steps[0.0] == pytest.approx(0.3 * math.sqrt(2.0 / 60.0), rel=0.2)
     assert steps[5.0] < 0.4 * steps[0.0]
     assert spread[5.0] == pytest.approx(spread[0.0], rel=0.35)
+
+
+def test_the_published_velocity_carries_the_rate_of_the_estimators_bias() -> None:
+    v = KinematicVehicle((0.0, 0.0, -10.0), 0.0, seed=3,
+                         estimate_error=EstimateError(horizontal_m=0.3, tau_s=60.0, smoothing_s=5.0))
+    errs, rates = [], []
+    for _ in range(200):
+        b0 = np.asarray(v.position_bias_m)
+        vel = np.asarray(v.estimate()[1])
+        v.step(0.05)
+        rate = (np.asarray(v.position_bias_m) - b0) / 0.05
+        errs.append(np.linalg.norm(vel - np.asarray(v.truth().v_ned_mps) - rate))
+        rates.append(np.linalg.norm(rate))
+    # the published velocity less the true one is the bias rate (to the roughness of the raw process)
+    assert float(np.median(errs)) < 0.25 * float(np.median(rates))

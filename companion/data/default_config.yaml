@@ -37,7 +37,7 @@ localization:
   tracker_meas_sigma_m: 0.03
   tracker_meas_sigma_yaw_deg: 2.0
   tracker_reset_after_rejects: 15
-  tracker_drift_m_per_sqrt_s: 0.03
+  tracker_drift_m_per_sqrt_s: 0.01
   expected_length_m: [0.2, 2.0]
   expected_diameter_m: [0.01, 0.2]
   stereo_baseline_m: 0.095
@@ -64,6 +64,9 @@ guidance:
   max_target_jump_deg: 10.0
   max_target_drift_mps: 0.05
   max_target_drift_dps: 0.5
+  max_target_drift_h_m: 0.5
+  max_target_drift_v_m: 0.1
+  max_target_drift_yaw_deg: 5.0
   position_tolerance_m: 0.05
   yaw_tolerance_deg: 2.0
   hold_time_s: 2.0

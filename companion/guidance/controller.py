@@ -74,6 +74,7 @@ class GuidanceMemory:
     sleeve: SleeveEstimate | None = None  # the last usable estimate (what the plan and the envelope use)
     identified: SleeveEstimate | None = None  # the jump reference: the estimate when POSITION_ADJUST began,
     # since moved toward each usable estimate at most max_target_drift_mps (follow_approached)
+    identified_first: SleeveEstimate | None = None  # the estimate when POSITION_ADJUST began (the drift origin)
     dock_yaw_rad: float | None = None  # heading chosen for this approach (follows the estimate, never flips)
     last_setpoint: Setpoint | None = None  # the last emitted (enveloped) setpoint
     t_target_lost_since_ns: int | None = None
@@ -167,7 +168,7 @@ def guidance_step(mem: GuidanceMemory, tick: TickInputs, now_ns: int, cfg: Guida
             dock_yaw = choose_dock_yaw(sleeve.yaw_rad, dock_yaw)
     identified = mem.identified
     if mem.state in _TRACKING and problem is None and tick.estimate is not None and identified is not None:
-        identified = follow_approached(identified, tick.estimate, dt_s, cfg)
+        identified = follow_approached(identified, tick.estimate, dt_s, cfg, mem.identified_first)
     lost_since = None
     if mem.state in _TRACKING and problem is not None:
         lost_since = mem.t_target_lost_since_ns if mem.t_target_lost_since_ns is not None else now_ns
@@ -201,7 +202,7 @@ def guidance_step(mem: GuidanceMemory, tick: TickInputs, now_ns: int, cfg: Guida
             new = GuidanceMemory(state=state, t_state_entered_ns=now_ns, t_last_tick_ns=now_ns,
                                  arm_pose=Pose(v.p_ned_m, v.yaw_rad), arm_mode=(ap.main_mode, ap.sub_mode))
         elif state is ApproachState.POSITION_ADJUST and mem.state is ApproachState.HOVER_IDENTIFY:
-            new = dataclasses.replace(new, identified=sleeve)
+            new = dataclasses.replace(new, identified=sleeve, identified_first=sleeve)
         elif state is ApproachState.ABORT:
             assert new.arm_pose is not None
             hold = _last_pose(new.last_setpoint) or new.arm_pose

@@ -185,8 +185,9 @@ def target_problem(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> 
     horizontally, the mid waypoint not more than ``max_radius_m`` above it and the docked pose not more than
     that below it; and (once the vehicle flies to the sleeve) it lies within ``max_target_jump_m`` and
     ``max_target_jump_deg`` of the sleeve identified then (``approached``, which since follows usable
-    estimates no faster than ``max_target_drift_mps`` / ``max_target_drift_dps``: ``follow_approached``):
-    another sleeve, or an estimate walking away faster than the drift of PX4's position estimate, is never
+    estimates no faster than ``max_target_drift_mps`` / ``max_target_drift_dps`` and no further than
+    ``max_target_drift_h_m`` / ``_v_m`` / ``_yaw_deg`` in all: ``follow_approached``): another sleeve, or
+    an estimate walking away faster or further than the drift of PX4's position estimate, is never
     followed.
     """
     problem = frames_problem(inputs.t_last_frame_ns, now_ns, cfg)
@@ -221,26 +222,45 @@ def target_problem(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> 
     return None
 
 
-def follow_approached(ref: SleeveEstimate, estimate: SleeveEstimate, dt_s: float, cfg: GuidanceConfig
-                      ) -> SleeveEstimate:
+def follow_approached(ref: SleeveEstimate, estimate: SleeveEstimate, dt_s: float, cfg: GuidanceConfig,
+                      origin: SleeveEstimate | None = None) -> SleeveEstimate:
     """The sleeve being approached (the jump reference), moved toward a usable ``estimate`` by at most
-    ``max_target_drift_mps * dt_s`` (straight toward it) and ``max_target_drift_dps * dt_s`` in yaw.
+    ``max_target_drift_mps * dt_s`` (straight toward it) and ``max_target_drift_dps * dt_s`` in yaw, and
+    kept within ``max_target_drift_h_m`` horizontally, ``max_target_drift_v_m`` vertically and
+    ``max_target_drift_yaw_deg`` of ``origin`` (the sleeve as identified; None: ``ref``'s own pose is the
+    origin, so it cannot move beyond the limits from there).
 
     PX4's position estimate drifts (a GNSS fix wanders by decimetres a minute), and the sleeve, fixed in the
     world, drifts with it in the local frame: a reference fixed at identification would call that drift a
-    jump and abort a good approach (the ``estimator`` scenario). The reference follows slow drift only: a jump
-    to another sleeve outruns it, and while the target is lost (the caller moves it only for a usable
-    estimate) it does not move at all, so a walking estimate is followed no faster than the drift limit."""
+    jump and abort a good approach, or hold on a frozen reference while the vehicle flies its drifting
+    estimate (the ``estimator`` scenario). The reference follows slow drift only: a jump to another sleeve
+    outruns it; while the target is lost (the caller moves it only for a usable estimate) it does not move;
+    and in all it moves no further than the limits, so a slowly walking estimate (a sinking one above all)
+    is followed that far and no further, and beyond it by ``max_target_jump_m`` at most before the target
+    counts as lost."""
     dt = max(0.0, dt_s)
+    o = origin if origin is not None else ref
     step_m = cfg.max_target_drift_mps * dt
     d = [e - r for e, r in zip(estimate.p_ned_m, ref.p_ned_m, strict=True)]
     dist = math.sqrt(sum(x * x for x in d))
     k = 1.0 if dist <= step_m else step_m / dist
-    p: Vec3 = (ref.p_ned_m[0] + k * d[0], ref.p_ned_m[1] + k * d[1], ref.p_ned_m[2] + k * d[2])
+    p = [ref.p_ned_m[i] + k * d[i] for i in range(3)]
+    # the total limits, from the origin
+    dn, de = p[0] - o.p_ned_m[0], p[1] - o.p_ned_m[1]
+    dh = math.hypot(dn, de)
+    if dh > cfg.max_target_drift_h_m:
+        f = cfg.max_target_drift_h_m / dh
+        p[0], p[1] = o.p_ned_m[0] + dn * f, o.p_ned_m[1] + de * f
+    lim_v = cfg.max_target_drift_v_m
+    p[2] = min(o.p_ned_m[2] + lim_v, max(o.p_ned_m[2] - lim_v, p[2]))
     step_rad = math.radians(cfg.max_target_drift_dps) * dt
     dyaw = wrap_half_pi(estimate.yaw_rad - ref.yaw_rad)
     yaw = wrap_half_pi(ref.yaw_rad + max(-step_rad, min(step_rad, dyaw)))
-    return dataclasses.replace(ref, p_ned_m=p, yaw_rad=yaw)
+    lim_yaw = math.radians(cfg.max_target_drift_yaw_deg)
+    off = wrap_half_pi(yaw - o.yaw_rad)
+    if abs(off) > lim_yaw:
+        yaw = wrap_half_pi(o.yaw_rad + math.copysign(lim_yaw, off))
+    return dataclasses.replace(ref, p_ned_m=(p[0], p[1], p[2]), yaw_rad=yaw)
 
 
 def target_lost_s(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> float:

@@ -4,10 +4,12 @@ The state is the sleeve centre in NED with a per-axis variance and the *doubled*
 variance: a line's heading is defined modulo pi, and doubling it makes it an ordinary angle modulo 2 pi, so
 innovations are wrapped once and 89 deg and -89 deg average to 90 deg, not 0. Each axis is a scalar Kalman
 filter for a constant with a process noise: the sleeve is fixed in the world but not in PX4's local frame,
-which drifts with the vehicle's position estimate (``tracker_drift_m_per_sqrt_s``, 3 cm per sqrt(s): at
-1 cm a GNSS estimate that moves a few cm within a second outran the filter, its observations were gated out
-and the tracker re-seeded over and over, so a held approach never counted as docked). So the filter keeps
-listening and the reported sigma grows while no observation arrives.
+which drifts with the vehicle's position estimate (``tracker_drift_m_per_sqrt_s``, 1 cm per sqrt(s): enough
+for a GNSS estimate that the EKF smooths over seconds, the ``estimator`` scenario; an estimate that moves
+several cm within a second outruns it, gates the sleeve out and re-seeds the tracker over and over, and needs
+about 3 cm, at the cost of confidence: a sleeve 7 m away is then never confident, and one unseen loses
+confidence within 0.4-2.5 s instead of ~20 s). So the filter keeps listening and the reported sigma grows
+while no observation arrives.
 
 Measurement noise: ``tracker_meas_sigma_m`` scaled by ``max(1, (distance / 2 m)^2)`` (depth noise grows as
 Z^2), combined with the observation's own depth spread, tripled for unrefined (coarse-box) observations

@@ -8,8 +8,9 @@ Per run of a scenario, in one asyncio loop and in real time:
 - a small ground station (``GcsClient``) that sends the arm command as an operator would, once the companion's
   heartbeat is seen.
 The run ends when the daemon reports the docked pose held (``HOLD`` + docked; with the run's ``hold_s``, once
-it has held that much longer, the largest error of the true docking point over that hold reported), when the
-approach ends (``IDLE`` after ``ABORT``), or at the run's timeout. The result is the design's JSON.
+it has held that much longer: it succeeds only if it stayed in HOLD, ends the hold with the sleeve in sight
+and its true docking point stayed within ``HOLD_MAX_ERROR_M`` of the ideal, the largest error reported), when
+the approach ends (``IDLE`` after ``ABORT``), or at the run's timeout. The result is the design's JSON.
 """
 
 from __future__ import annotations
@@ -117,6 +118,7 @@ def _dock_point_ned(p_ned: np.ndarray, q: tuple[float, float, float, float], doc
 
 
 ORACLE = "oracle"
+HOLD_MAX_ERROR_M = 0.1  # a run's hold (hold_s) counts only if its true docking point stayed this close to the ideal
 
 
 async def _run_one(run: Run, cfg: Config, detector: BoxDetector | str, record_path: str | None) -> RunResult:
@@ -199,10 +201,13 @@ async def _run_one(run: Run, cfg: Config, detector: BoxDetector | str, record_pa
                         break
                     hold_max_err = max(hold_max_err, float(np.linalg.norm(pd - ideal)))
                     if t - t_docked >= run.hold_s:
+                        # the hold ends with the sleeve in sight, not part way through a loss
+                        hold_lost = daemon.guidance.memory.t_target_lost_since_ns is not None
                         break
                 elif daemon.guidance.memory.docked:
                     docked = True
                     t_docked = t
+                    hold_max_err = float(np.linalg.norm(pd - ideal))
                     if run.hold_s <= 0.0:
                         break
                 if seen_active and st is ApproachState.IDLE:
@@ -233,7 +238,8 @@ async def _run_one(run: Run, cfg: Config, detector: BoxDetector | str, record_pa
     f2s = np.asarray(st.frame_to_setpoint_ms)
     c2s = np.asarray(st.capture_to_setpoint_ms)
     held_s = (traj[-1][0] - t_docked) if (t_docked is not None and traj) else 0.0
-    held = docked and not hold_lost and held_s >= run.hold_s - 0.1
+    held = docked and not hold_lost and held_s >= run.hold_s - 0.1 and (
+        run.hold_s <= 0.0 or hold_max_err <= HOLD_MAX_ERROR_M)
     return RunResult(
         name=run.name, success=held, final_state=daemon.state.name,
         time_to_hold_s=t_hold, error_m={"x": float(err[0]), "y": float(err[1]), "z": float(err[2])},

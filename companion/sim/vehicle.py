@@ -282,12 +282,16 @@ class KinematicVehicle:
         return quat_multiply(quat_from_euler(0.0, 0.0, self._yaw_bias), self._s.q_ned_frd)
 
     def estimate(self) -> tuple[Vec3, Vec3, Quat]:
-        """(p_ned_m, v_ned_mps, q_ned_frd) as the autopilot publishes them: the estimator's error, and
-        position with seeded white noise."""
+        """(p_ned_m, v_ned_mps, q_ned_frd) as the autopilot publishes them: the estimator's error (the
+        velocity with the rate of the smoothed bias), and position with seeded white noise."""
         p = np.asarray(self._s.p_ned_m) + self._bias
         if self.position_noise_m > 0.0:
             p = p + self._noise_rng.normal(0.0, self.position_noise_m, 3)
-        return _vec(p), self._s.v_ned_mps, self.estimated_attitude()
+        v = np.asarray(self._s.v_ned_mps)
+        lag = self.estimate_error.smoothing_s
+        if lag > 0.0:
+            v = v + (self._bias_raw - self._bias) / lag  # the estimate moves with its bias (its rate)
+        return _vec(p), _vec(v), self.estimated_attitude()
 
 
 # ------------------------------------------------------------------------------------------------ endpoint
