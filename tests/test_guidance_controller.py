@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import pytest
@@ -863,50 +864,50 @@ def test_the_jump_reference_moves_no_faster_or_further_than_the_drift_limits_and
         assert abs(wrap_half_pi(after.yaw_rad - origin.yaw_rad)) <= math.radians(CFG.max_target_drift_yaw_deg) + 1e-9
 
 
+def _docked_under(est_at: Callable[[int, float], SleeveEstimate], check: Callable[[Setpoint], None],
+                  seconds: float = 60.0) -> list[GuidanceOutput]:
+    """Dock, then feed ``est_at(now_ns, seconds since docking)`` each tick for ``seconds`` (until the
+    approach ends), calling ``check`` on every setpoint; the outputs."""
+    f = _docked_flight()
+    t0 = f.now
+    outs = []
+    for _ in range(round(seconds * CFG.rate_hz)):
+        out = f.tick(est=est_at(f.now, (f.now - t0) * 1e-9))
+        outs.append(out)
+        if out.state is S.IDLE:
+            break  # aborted and handed back
+        assert out.setpoint is not None
+        check(out.setpoint)
+    return outs
+
+
 @pytest.mark.parametrize(("v_mps", "axis"), [((0.0, 0.0, 0.045), "down"), ((0.0, 0.045, 0.0), "east")])
 def test_a_slowly_walking_estimate_is_followed_no_further_than_the_total_drift_limits_then_aborts(
     v_mps: tuple[float, float, float], axis: str
 ) -> None:
     """An estimate sinking (or sliding) at 0.045 m/s, under the drift rate: followed without a limit in all,
     the commanded height above the real sleeve went from 1.0 m to 0.10 m in 20 s and below it after 30 s."""
-    f = _docked_flight()
-    docked = f.log[-1].setpoint
+    docked = _docked_flight().log[-1].setpoint
     assert docked is not None
-    t0 = f.now
-    outs = []
-    for _ in range(round(60.0 * CFG.rate_hz)):
-        dt = (f.now - t0) * 1e-9
-        p = (SLEEVE[0] + v_mps[0] * dt, SLEEVE[1] + v_mps[1] * dt, SLEEVE[2] + v_mps[2] * dt)
-        out = f.tick(est=estimate(f.now, p=p))
-        outs.append(out)
-        if out.state is S.IDLE:
-            break  # aborted and handed back
-        sp = out.setpoint
-        assert sp is not None
+
+    def check(sp: Setpoint) -> None:
         # above the real sleeve by at least the docking height less the two allowances
         assert SLEEVE[2] - sp.p_ned_m[2] >= (CFG.dock_height_m - CFG.max_target_drift_v_m
                                               - CFG.max_target_jump_m - 1e-6)
         assert math.hypot(sp.p_ned_m[0] - docked.p_ned_m[0], sp.p_ned_m[1] - docked.p_ned_m[1]) <= (
             CFG.max_target_drift_h_m + CFG.max_target_jump_m + 1e-6)
+
+    outs = _docked_under(lambda now, t: estimate(now, p=(SLEEVE[0] + v_mps[0] * t, SLEEVE[1] + v_mps[1] * t,
+                                                         SLEEVE[2] + v_mps[2] * t)), check)
     assert any("jumped" in n for o in outs for n in o.notes)
     assert S.ABORT in {o.state for o in outs}
 
 
 def test_a_slowly_turning_estimate_is_followed_no_further_than_the_total_yaw_limit() -> None:
-    f = _docked_flight()
-    docked = f.log[-1].setpoint
-    assert docked is not None
-    t0 = f.now
-    outs = []
-    for _ in range(round(60.0 * CFG.rate_hz)):
-        dt = (f.now - t0) * 1e-9
-        out = f.tick(est=estimate(f.now, yaw=SLEEVE_YAW + math.radians(0.45) * dt))
-        outs.append(out)
-        if out.state is S.IDLE:
-            break
-        sp = out.setpoint
-        assert sp is not None
+    def check(sp: Setpoint) -> None:
         # from the sleeve's yaw as identified (the docking heading is along the sleeve, modulo pi)
         assert math.degrees(abs(wrap_half_pi(sp.yaw_rad - SLEEVE_YAW))) <= (
             CFG.max_target_drift_yaw_deg + CFG.max_target_jump_deg + 0.01)  # + a tick of turn
+
+    outs = _docked_under(lambda now, t: estimate(now, yaw=SLEEVE_YAW + math.radians(0.45) * t), check)
     assert S.ABORT in {o.state for o in outs}
