@@ -146,10 +146,9 @@ def no_depth_bands_px(depth_m: npt.NDArray[np.floating], min_depth_m: float, max
     return int(cols[0]), int(rows[0]), int(W - 1 - cols[-1]), int(H - 1 - rows[-1])
 
 
-def _far_depth(depth_m: npt.NDArray[np.floating], col: int | None, row: int | None, min_depth_m: float,
-               max_depth_m: float) -> float | None:
-    """The farthest valid depth in one column (or row), None when it has none."""
-    a = np.asarray(depth_m[:, col] if col is not None else depth_m[row, :], dtype=np.float64)
+def _far_depth(depth_m: npt.NDArray[np.floating], col: int, min_depth_m: float, max_depth_m: float) -> float | None:
+    """The farthest valid depth in one column, None when it has none."""
+    a = np.asarray(depth_m[:, col], dtype=np.float64)
     with np.errstate(invalid="ignore"):
         ok = (a > min_depth_m) & (a < max_depth_m)
     return float(a[ok].max()) if ok.any() else None
@@ -182,10 +181,10 @@ def depth_edges_px(depth_m: npt.NDArray[np.floating], intrinsics: CameraIntrinsi
     u_left, u_right = -0.5, W - 0.5
     v_top, v_bottom = -0.5, H - 0.5
     if left:
-        zf = _far_depth(depth_m, left, None, loc.min_depth_m, loc.max_depth_m) or z
+        zf = _far_depth(depth_m, left, loc.min_depth_m, loc.max_depth_m) or z
         u_left = left - 0.5 + max(0.0, K.fx_px * c_l * (1.0 / z - 1.0 / zf))
     if right:
-        zf = _far_depth(depth_m, W - 1 - right, None, loc.min_depth_m, loc.max_depth_m) or z
+        zf = _far_depth(depth_m, W - 1 - right, loc.min_depth_m, loc.max_depth_m) or z
         u_right = W - 0.5 - right - max(0.0, K.fx_px * c_r * (1.0 / z - 1.0 / zf))
     if top:
         v_top = top - 0.5
@@ -253,10 +252,9 @@ def observe(frame: RGBDFrame, box: OrientedBox, vehicle_state: VehicleState, cfg
     sleeve that runs into one ends, or is pushed sideways, short of the sleeve, whether or not the sleeve
     reaches the image edge; where the detector's box reaches the image edge, an end at any band it points
     into counts, even one wider than the depth camera's field of view explains: ``end_in_no_depth_band``),
-    when the depth does not
-    refine the box (the depth there does not show a whole sleeve: no estimate rather than one from the
-    detector's box alone), when there is no usable depth at the sleeve, or when its measured size is
-    implausible (outside half / 1.5x the configured ranges).
+    when the depth does not refine the box (the depth there does not show a whole sleeve: no estimate rather
+    than one from the detector's box alone), when there is no usable depth at the sleeve, or when its
+    measured size is implausible (outside half / 1.5x the configured ranges).
 
     So a sleeve must fit in the image at the docking height: along the image's short axis (the sleeve's
     direction once docked) about ``dock_height_m * height_px / fy`` (1.1 m at 1 m for the D455 colour

@@ -164,12 +164,11 @@ async def _run_one(run: Run, cfg: Config, detector: BoxDetector | str, record_pa
     t_docked: float | None = None
     hold_max_err = 0.0
     hold_lost = False
-    docked = False
     processed_at_arm = 0  # frames processed before the arm command: not in the detector rate
     t0 = time.monotonic()
 
     async def monitor() -> None:
-        nonlocal min_clear, t_arm, t_hold, docked, processed_at_arm, t_docked, hold_max_err, hold_lost
+        nonlocal min_clear, t_arm, t_hold, processed_at_arm, t_docked, hold_max_err, hold_lost
         async with GcsClient(f"udpout:127.0.0.1:{port_gcs}") as gcs:
             # wait until the daemon sees frames, has processed one and sees the autopilot, as an operator would
             while not (daemon.ready.is_set() and daemon.stats.frames_processed > 0
@@ -205,7 +204,6 @@ async def _run_one(run: Run, cfg: Config, detector: BoxDetector | str, record_pa
                         hold_lost = daemon.guidance.memory.t_target_lost_since_ns is not None
                         break
                 elif daemon.guidance.memory.docked:
-                    docked = True
                     t_docked = t
                     hold_max_err = float(np.linalg.norm(pd - ideal))
                     if run.hold_s <= 0.0:
@@ -238,7 +236,7 @@ async def _run_one(run: Run, cfg: Config, detector: BoxDetector | str, record_pa
     f2s = np.asarray(st.frame_to_setpoint_ms)
     c2s = np.asarray(st.capture_to_setpoint_ms)
     held_s = (traj[-1][0] - t_docked) if (t_docked is not None and traj) else 0.0
-    held = docked and not hold_lost and held_s >= run.hold_s - 0.1 and (
+    held = t_docked is not None and not hold_lost and held_s >= run.hold_s - 0.1 and (
         run.hold_s <= 0.0 or hold_max_err <= HOLD_MAX_ERROR_M)
     return RunResult(
         name=run.name, success=held, final_state=daemon.state.name,
