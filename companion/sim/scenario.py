@@ -53,9 +53,13 @@ class WindSpec:
 
 @dataclass(frozen=True)
 class EstimateErrorSpec:
-    """The autopilot's state-estimate error (``vehicle.EstimateError``): position bias one-sigma per axis
-    (horizontal, vertical), its correlation time, a constant heading error one-sigma, and the lag that
-    smooths the bias."""
+    """The autopilot's state-estimate error (PX4's EKF on GNSS), as ``vehicle.KinematicVehicle`` applies it
+    (``vehicle.EstimateError`` is this class): a position bias that wanders as a first-order Gauss-Markov
+    process (stationary one-sigma ``horizontal_m`` on north and east, ``vertical_m`` down, correlation time
+    ``tau_s``) seen through a first-order lag of ``smoothing_s`` (the EKF blends the GNSS error in over
+    seconds, so the estimate is smooth in the short term: without the lag the process alone moves 5 cm in a
+    second at 0.3 m / 60 s), and a constant heading error (one-sigma ``yaw_deg``), drawn from the run's
+    seed. The default is no error."""
 
     horizontal_m: float = 0.0
     vertical_m: float = 0.0

@@ -69,7 +69,7 @@ from companion.mavlink.px4 import (
     mode_name,
 )
 from companion.mavlink.transport import Addr, UdpTransport
-from companion.sim.scenario import Run
+from companion.sim.scenario import EstimateErrorSpec, Run
 
 __all__ = ["EstimateError", "KinematicVehicle", "Target", "VehicleEndpoint", "VehicleLimits", "VehicleTruth",
            "WindModel", "step_dynamics", "vehicle_for_run"]
@@ -102,20 +102,7 @@ class WindModel:
     gust_tau_s: float = 2.0
 
 
-@dataclass(frozen=True)
-class EstimateError:
-    """The autopilot's state-estimate error (PX4's EKF on GNSS): a position bias that wanders as a first-order
-    Gauss-Markov process (stationary one-sigma ``horizontal_m`` on north and east, ``vertical_m`` down,
-    correlation time ``tau_s``) seen through a first-order lag of ``smoothing_s`` (the EKF blends the GNSS
-    error in over seconds, so the estimate is smooth in the short term: without the lag the process alone
-    moves 5 cm in a second at 0.3 m / 60 s), and a constant heading error (one-sigma ``yaw_deg``), drawn
-    from the run's seed. The default is no error."""
-
-    horizontal_m: float = 0.0
-    vertical_m: float = 0.0
-    tau_s: float = 30.0
-    yaw_deg: float = 0.0
-    smoothing_s: float = 5.0
+EstimateError = EstimateErrorSpec  # the estimator's error the vehicle publishes and flies (one class for both)
 
 
 @dataclass(frozen=True)
@@ -641,10 +628,8 @@ class VehicleEndpoint:
 
 def vehicle_for_run(run: Run, limits: VehicleLimits | None = None) -> KinematicVehicle:
     """A vehicle at a scenario run's start pose, with its wind, estimator error, position noise and seed."""
-    e = run.estimate_error
     return KinematicVehicle(run.start.position_ned_m, math.radians(run.start.yaw_deg), limits=limits,
                             wind=WindModel(run.wind.mean_mps, run.wind.gust_mps),
                             position_noise_m=run.position_noise_m, seed=run.seed,
-                            estimate_error=EstimateError(e.horizontal_m, e.vertical_m, e.tau_s, e.yaw_deg,
-                                                         e.smoothing_s))
+                            estimate_error=run.estimate_error)
 
