@@ -34,7 +34,14 @@ import numpy.typing as npt
 from companion.domain import PIXEL_CENTRE, OrientedBox
 from companion.errors import CompanionError
 from companion.geometry import R_BODY_CAM_DOWN, quat_from_euler, quat_to_matrix
-from companion.sim.render import ImageEffects, Renderer, RenderResult, d455_intrinsics, random_scene
+from companion.sim.render import (
+    RENDERER_VERSION,
+    ImageEffects,
+    Renderer,
+    RenderResult,
+    d455_intrinsics,
+    random_scene,
+)
 
 __all__ = [
     "MANIFEST",
@@ -218,6 +225,7 @@ def sample_frame(
         "exposure_gain": effects.exposure_gain,
         "blur_sigma_px": effects.blur_sigma_px,
         "color_noise_sigma": effects.color_noise_sigma,
+        "psf_sigma_px": effects.psf_sigma_px,
         **info,
         "sleeves": [
             {
@@ -261,7 +269,7 @@ MANIFEST = "dataset.json"  # what a set directory holds: its seed and options, s
 def _manifest(seed: int, opts: DatasetOptions, write_depth: bool) -> dict[str, object]:
     d = dataclasses.asdict(opts)
     d["distance_m"] = list(opts.distance_m)
-    return {"seed": int(seed), "depth": bool(write_depth), "options": d}
+    return {"seed": int(seed), "depth": bool(write_depth), "options": d, "renderer": RENDERER_VERSION}
 
 
 def check_set_directory(out_dir: str | Path, seed: int, opts: DatasetOptions | None = None,
@@ -280,7 +288,7 @@ def check_set_directory(out_dir: str | Path, seed: int, opts: DatasetOptions | N
             raise CompanionError(f"{mf}: unreadable set manifest ({type(err).__name__})") from None
         if not isinstance(have, dict):
             raise CompanionError(f"{mf}: unreadable set manifest (not a JSON object)")
-        for key in ("seed", "depth", "options"):
+        for key in ("seed", "depth", "options", "renderer"):
             if have.get(key) != want[key]:
                 raise CompanionError(f"{out}: holds frames of another set ({MANIFEST}: {key} {have.get(key)!r}, "
                                      f"this run: {want[key]!r}); give another --out")

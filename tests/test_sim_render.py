@@ -192,17 +192,92 @@ def test_frame_has_d455_like_geometry():
     assert not f.depth_m.flags.writeable
 
 
+@pytest.mark.parametrize("psf_sigma_px", [0.0, 0.5, 1.0])
 @pytest.mark.parametrize("yaw_deg", [0.0, 30.0, 89.0, 135.0])
 @pytest.mark.parametrize("tilt_rad", [0.0, 0.4, -0.4])
-def test_tiled_conductor_casting_equals_casting_every_pixel(yaw_deg, tilt_rad):
+def test_tiled_conductor_casting_equals_casting_every_pixel(yaw_deg, tilt_rad, psf_sigma_px):
     scene = _scene(math.radians(yaw_deg))
     r = Renderer(scene, seed=0)
     cyl = next(c for c in r._cyls if not c.is_sleeve)
     R, pc = camera_pose_ned((SLEEVE_P[0] + 0.5, SLEEVE_P[1] - 0.7, SLEEVE_P[2] - 2.5),
                             quat_from_euler(0.1, tilt_rad, 0.3), R_BODY_CAM_DOWN, (0, 0, 0))
     W, H = r.K.width_px, r.K.height_px
-    full, _ = r._cylinder_hits(cyl, R, pc, 0, 0, W, H)
-    tiled, _ = r._long_cylinder_hits(cyl, R, pc, 0, 0, W, H)
+    full_hits = r._cylinder_hits(cyl, R, pc, 0, 0, W, H, psf_sigma_px)
+    tiled_hits = r._long_cylinder_hits(cyl, R, pc, 0, 0, W, H, psf_sigma_px)
+    full, tiled = full_hits.depth, tiled_hits.depth
     assert np.isfinite(full).sum() > 0
     assert np.array_equal(np.isfinite(full), np.isfinite(tiled))
     assert np.allclose(full[np.isfinite(full)], tiled[np.isfinite(tiled)])
+    # the tiles cover every pixel the anti-aliased edge reaches, too
+    assert np.array_equal(full_hits.coverage > 0, tiled_hits.coverage > 0)
+    assert np.allclose(full_hits.coverage, tiled_hits.coverage)
+
+
+# ------------------------------------------------------------------------------------------ anti-aliasing
+
+def _thin_conductor_view(psf_sigma_px: float, height_m: float = 20.0, diameter_m: float = 0.02):
+    """A lone conductor far below a camera looking straight down, slightly oblique to the pixel rows (the
+    case a pixel-centre cast breaks into dashes)."""
+    yaw = math.radians(3.0)
+    scene = SceneSpec((), (ConductorGeom(SLEEVE_P, yaw, diameter_m),))
+    r = Renderer(scene, seed=2, effects=ImageEffects(color_noise_sigma=0.0, psf_sigma_px=psf_sigma_px))
+    p_veh = (SLEEVE_P[0], SLEEVE_P[1], SLEEVE_P[2] - height_m)
+    R, pc = camera_pose_ned(p_veh, quat_from_euler(0.0, 0.0, math.pi / 2), R_BODY_CAM_DOWN, (0, 0, 0))
+    return r, R, pc
+
+
+def test_the_coverage_of_a_sub_pixel_conductor_integrates_to_its_projected_width():
+    """Across the line, the coverage of each column sums to the projected diameter (the PSF keeps the
+    'ink'), and it does so in every column: the line is continuous."""
+    r, R, pc = _thin_conductor_view(0.5)
+    W, H = r.K.width_px, r.K.height_px
+    cyl = r._cyls[0]
+    hits = r._long_cylinder_hits(cyl, R, pc, 0, 0, W, H, 0.5)
+    z = float(R.T @ (cyl.c - pc) @ np.array([0.0, 0.0, 1.0]))
+    width_px = 2 * cyl.r * r.K.fx_px / z
+    assert 0.2 < width_px < 0.6  # thinner than a pixel
+    cols = hits.coverage[:, 100:W - 100].sum(axis=0)
+    # the line crosses the rows at 3 deg: a column's profile is 1/cos(3 deg) longer than the normal one; a
+    # Gaussian of sigma 0.5 px sampled at pixel centres sums to 1 within a few percent, wherever it is centred
+    assert np.allclose(cols, width_px / math.cos(math.radians(3.0)), rtol=0.05)
+
+
+def test_a_sub_pixel_conductor_renders_continuous_with_the_psf_and_broken_without_it():
+    def ink_per_column(psf: float) -> np.ndarray:
+        r, R, pc = _thin_conductor_view(psf)
+        img = r.render(R, pc).frame.color_bgr.astype(np.float32)
+        bare = Renderer(SceneSpec((), (), seed=r.scene.seed), seed=2,
+                        effects=ImageEffects(color_noise_sigma=0.0)).render(R, pc).frame.color_bgr
+        return np.abs(img - bare.astype(np.float32)).sum(axis=(0, 2))[100:-100]
+
+    smooth = ink_per_column(0.5)
+    hard = ink_per_column(0.0)
+    assert smooth.min() >= 3  # continuous: the line darkens every column (the ground behind it varies)
+    assert (hard == 0).mean() > 0.2  # the pixel-centre cast misses the line in many columns
+
+
+def test_the_psf_changes_colour_only_at_edges_and_never_depth_or_truth():
+    scene = SceneSpec((SleeveGeom(SLEEVE_P, 0.5, 0.6, 0.06),), (ConductorGeom(SLEEVE_P, 0.5, 0.03),),
+                      fog_visibility_m=30.0)
+    p_veh = (SLEEVE_P[0] + 0.2, SLEEVE_P[1], SLEEVE_P[2] - 1.5)
+    R, pc = camera_pose_ned(p_veh, quat_from_euler(0.05, 0.1, 0.3), R_BODY_CAM_DOWN, (0, 0, 0))
+    out = {psf: Renderer(scene, seed=4, effects=ImageEffects(color_noise_sigma=0.0, psf_sigma_px=psf)).render(R, pc)
+           for psf in (0.0, 0.5)}
+    a, b = out[0.0], out[0.5]
+    assert a.truth == b.truth
+    assert np.array_equal(a.true_depth_m, b.true_depth_m)
+    assert np.array_equal(a.frame.depth_m, b.frame.depth_m)
+    ca = a.frame.color_bgr.astype(int)
+    cb = b.frame.color_bgr.astype(int)
+    diff = np.abs(ca - cb).max(axis=2)
+    assert diff.max() > 20  # the edges do change
+    # away from every depth edge (silhouettes, and the sleeve's ends on its conductor) the colour is the same
+    z = a.true_depth_m
+    step = np.zeros(z.shape, bool)
+    step[:, 1:] |= np.abs(np.diff(z, axis=1)) > 0.004
+    step[1:, :] |= np.abs(np.diff(z, axis=0)) > 0.004
+    far = ~cv2.dilate(step.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
+    on_cylinders = far & (z < 5.0)  # the sleeve and conductor (the ground is 11 m away)
+    assert on_cylinders.sum() > 500 and (far & (z > 5.0)).sum() > 100_000
+    # (within rounding; a highlight's shininess of 60 turns a float32 rounding of the normal into a few levels)
+    assert diff[far].max() <= 5 and (diff[far] > 1).mean() < 1e-4

@@ -11,6 +11,11 @@ surfaces (projected diameter below a few pixels), on specular highlights, at dep
 none outside the depth camera's field of view (the bands along the image edges, the left and right ones wider
 for near surfaces: ``DepthModel.depth_hfov_deg``).
 Image effects: exposure gain, Gaussian blur, colour noise, fog.
+Anti-aliasing (``ImageEffects.psf_sigma_px``): the colour of a conductor or sleeve is its pixel coverage under
+a Gaussian point-spread function (the lens and the pixel's own area), computed analytically from the ray's
+closest approach to the cylinder's axis, so a conductor thinner than a pixel renders as a continuous faint
+line, not as the broken dashes a pixel-centre ray cast gives (which look like sleeves). Depth, the object
+mask and the ground truth stay pixel-centre hits; fog is applied per surface before the layers are blended.
 
 Ground truth per sleeve: the minimum-area rectangle of its *visible* silhouette (``OrientedBox``), the visible
 fraction (visible pixels over the pixels of its unoccluded, unclipped silhouette, computed by extending the
@@ -33,6 +38,7 @@ from companion.sim.scenario import Run
 from companion.sim.textures import GROUND_STYLES, make_ground_texture
 
 __all__ = [
+    "RENDERER_VERSION",
     "ConductorGeom",
     "DepthModel",
     "ImageEffects",
@@ -47,6 +53,39 @@ __all__ = [
 
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
+
+_FOG_BGR = (200.0, 200.0, 200.0)
+
+# Bumped when the same (seed, frame) renders differently, so a data set directory is never a mix of two
+# renderers (``companion dataset synth`` refuses to add frames to a set made by another one).
+# 2: anti-aliased conductors and sleeves (``ImageEffects.psf_sigma_px``), fog per surface.
+RENDERER_VERSION = 2
+
+
+def _erf(x: F32) -> F32:
+    """Vectorised error function (Abramowitz & Stegun 7.1.26, |error| < 1.5e-7): numpy has none."""
+    ax = np.abs(x)
+    t = np.float32(1.0) / (np.float32(1.0) + np.float32(0.3275911) * ax)
+    poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
+    y = np.float32(1.0) - poly * np.exp(-ax * ax)
+    return np.asarray(np.sign(x) * y, dtype=np.float32)
+
+
+def _gauss_interval(lo: F32, hi: F32, sigma: F32) -> F32:
+    """Mass of a zero-mean Gaussian of std ``sigma`` on the interval [lo, hi]."""
+    k = np.float32(1.0 / math.sqrt(2.0)) / sigma
+    return np.asarray(0.5 * (_erf(hi * k) - _erf(lo * k)), dtype=np.float32)
+
+
+@dataclass(frozen=True, eq=False)
+class _Hits:
+    """A cylinder cast over a pixel window: ``depth`` of the pixel-centre hit (inf = miss), the depth and
+    axial coordinate to shade with (the hit, else the ray's closest approach to the axis; inf where the
+    coverage is nil) and the pixel coverage in [0, 1]."""
+    depth: F32
+    t_paint: F32
+    s_paint: F32
+    coverage: F32
 
 
 def d455_intrinsics(width_px: int = 848, height_px: int = 480) -> CameraIntrinsics:
@@ -104,6 +143,8 @@ class ImageEffects:
     exposure_gain: float = 1.0
     blur_sigma_px: float = 0.0
     color_noise_sigma: float = 2.0
+    # point-spread function of the lens and pixel for the cylinders' coverage; 0 = hard pixel-centre hits
+    psf_sigma_px: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -222,8 +263,10 @@ class Renderer:
 
     # ------------------------------------------------------------------------------------------ geometry
 
-    def _project_bounds(self, cyl: _Cyl, R_cam_ned: F64, p_cam: F64) -> tuple[int, int, int, int] | None:
-        """Pixel bounds (u0, v0, u1, v1) of a cylinder's projection, unclipped; None if not in front."""
+    def _project_bounds(self, cyl: _Cyl, R_cam_ned: F64, p_cam: F64, margin_px: int = 0
+                        ) -> tuple[int, int, int, int] | None:
+        """Pixel bounds (u0, v0, u1, v1) of a cylinder's projection plus ``margin_px``, unclipped; None if not
+        in front."""
         a = cyl.a
         perp1 = np.cross(a, [0.0, 0.0, 1.0])
         perp1 /= np.linalg.norm(perp1)
@@ -242,12 +285,14 @@ class Renderer:
         u = self.K.fx_px * pc[:, 0] / z + self.K.cx_px
         v = self.K.fy_px * pc[:, 1] / z + self.K.cy_px
         lim_u, lim_v = 3 * self.K.width_px, 3 * self.K.height_px
-        return (int(max(math.floor(u.min()) - 1, -lim_u)), int(max(math.floor(v.min()) - 1, -lim_v)),
-                int(min(math.ceil(u.max()) + 2, lim_u)), int(min(math.ceil(v.max()) + 2, lim_v)))
+        m = margin_px
+        return (int(max(math.floor(u.min()) - 1 - m, -lim_u)), int(max(math.floor(v.min()) - 1 - m, -lim_v)),
+                int(min(math.ceil(u.max()) + 2 + m, lim_u)), int(min(math.ceil(v.max()) + 2 + m, lim_v)))
 
-    def _cylinder_hits(self, cyl: _Cyl, R_ned_cam: F64, o: F64, u0: int, v0: int, u1: int, v1: int
-                       ) -> tuple[F32, F32]:
-        """Depth of the first hit (inf = miss) and the axial coordinate, over the pixel window."""
+    def _cylinder_hits(self, cyl: _Cyl, R_ned_cam: F64, o: F64, u0: int, v0: int, u1: int, v1: int,
+                       psf_sigma_px: float) -> _Hits:
+        """Cast the cylinder over the pixel window: pixel-centre hits and, for ``psf_sigma_px`` > 0, the
+        coverage of each pixel (Gaussian PSF across the axis times along it, at the ray's closest approach)."""
         xn = ((np.arange(u0, u1, dtype=np.float32) - self.K.cx_px) / self.K.fx_px)[None, :]
         yn = ((np.arange(v0, v1, dtype=np.float32) - self.K.cy_px) / self.K.fy_px)[:, None]
         R = R_ned_cam.astype(np.float32)
@@ -263,7 +308,8 @@ class Renderer:
         dd = xn * xn + yn * yn + 1.0  # |d|^2 (R orthonormal)
         A = dd - da * da
         B = 2.0 * dw
-        C = float(w_perp @ w_perp) - cyl.r * cyl.r
+        Cw = float(w_perp @ w_perp)
+        C = Cw - cyl.r * cyl.r
         disc = B * B - 4.0 * A * C
         hit = (disc >= 0) & (A > 1e-12)
         sq = np.sqrt(np.where(hit, disc, 0.0))
@@ -274,10 +320,29 @@ class Renderer:
         s = wa + t * da
         hit &= (t > 1e-3) & (np.abs(s) <= cyl.half_len)
         depth = np.where(hit, t, np.inf).astype(np.float32)
-        return depth, s.astype(np.float32)
+        if psf_sigma_px <= 0.0 or C < 0:
+            cov = hit.astype(np.float32)
+            return _Hits(depth, depth, s.astype(np.float32), cov)
+        # closest approach of the ray to the axis: t_c minimises |w_perp + t d_perp|^2 = A t^2 + B t + Cw
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_c = np.where(A > 1e-12, -B / (2.0 * A), np.inf).astype(np.float32)
+        d_min = np.sqrt(np.maximum(Cw + B * t_c / 2.0, 0.0)).astype(np.float32)
+        s_c = (wa + t_c * da).astype(np.float32)
+        # the PSF in metres at that depth, across the axis and (foreshortened) along it
+        sig_m = np.maximum(np.float32(psf_sigma_px / self.K.fx_px) * t_c * np.sqrt(dd), np.float32(1e-9))
+        sin_th = np.sqrt(np.maximum(A / dd, 0.04))
+        r = np.float32(cyl.r)
+        h = np.float32(cyl.half_len)
+        cov = (_gauss_interval(d_min - r, d_min + r, sig_m)
+               * _gauss_interval(s_c - h, s_c + h, sig_m / sin_th))
+        cov = np.where(np.isfinite(t_c) & (t_c > 1e-3), cov, 0.0).astype(np.float32)
+        cov = np.where(cov > 1e-3, cov, 0.0).astype(np.float32)
+        t_paint = np.where(hit, t, np.where(cov > 0, t_c, np.inf)).astype(np.float32)
+        s_paint = np.where(hit, s, s_c).astype(np.float32)
+        return _Hits(depth, t_paint, s_paint, cov)
 
-    def _long_cylinder_hits(self, cyl: _Cyl, R_ned_cam: F64, o: F64, u0: int, v0: int, u1: int, v1: int
-                            ) -> tuple[F32, F32]:
+    def _long_cylinder_hits(self, cyl: _Cyl, R_ned_cam: F64, o: F64, u0: int, v0: int, u1: int, v1: int,
+                            psf_sigma_px: float) -> _Hits:
         """``_cylinder_hits`` for a long conductor, cast only in the tiles its projected band crosses.
 
         A conductor crossing the image covers a few percent of it; casting every pixel of its bounding box
@@ -286,7 +351,10 @@ class Renderer:
         half-diagonal) of its centre. Exactness is kept: a tile that is skipped cannot contain a hit.
         """
         depth = np.full((v1 - v0, u1 - u0), np.inf, np.float32)
+        t_paint = np.full((v1 - v0, u1 - u0), np.inf, np.float32)
         axial = np.zeros((v1 - v0, u1 - u0), np.float32)
+        cov = np.zeros((v1 - v0, u1 - u0), np.float32)
+        out = _Hits(depth, t_paint, axial, cov)
         s = np.linspace(-cyl.half_len, cyl.half_len, 400)
         pts = cyl.c[None, :] + s[:, None] * cyl.a[None, :]
         pc = (R_ned_cam.T @ (pts - o).T).T
@@ -297,7 +365,7 @@ class Renderer:
         z0, z1 = p0[:, 2], p1[:, 2]
         keep = (z0 > near) | (z1 > near)
         if not keep.any():
-            return depth, axial
+            return out
         p0, p1, z0, z1 = p0[keep], p1[keep], z0[keep], z1[keep]
         with np.errstate(divide="ignore", invalid="ignore"):
             tcut = np.clip((near - z0) / (z1 - z0), 0.0, 1.0)
@@ -307,7 +375,7 @@ class Renderer:
         K = self.K
         a_uv = np.stack([K.fx_px * p0[:, 0] / p0[:, 2] + K.cx_px, K.fy_px * p0[:, 1] / p0[:, 2] + K.cy_px], 1)
         b_uv = np.stack([K.fx_px * p1[:, 0] / p1[:, 2] + K.cx_px, K.fy_px * p1[:, 1] / p1[:, 2] + K.cy_px], 1)
-        band = K.fx_px * cyl.r / np.minimum(p0[:, 2], p1[:, 2]) * 1.5 + 2.0
+        band = K.fx_px * cyl.r / np.minimum(p0[:, 2], p1[:, 2]) * 1.5 + 2.0 + 3.0 * psf_sigma_px
         del z
         nu, nv = 16, 12
         ue = np.linspace(u0, u1, nu + 1).round().astype(int)
@@ -324,10 +392,13 @@ class Renderer:
         need = (dist.min(1) <= half_diag).reshape(nv, nu)
         for j, i in zip(*np.nonzero(need), strict=True):
             tu0, tu1, tv0, tv1 = ue[i], ue[i + 1], ve[j], ve[j + 1]
-            d, sx = self._cylinder_hits(cyl, R_ned_cam, o, int(tu0), int(tv0), int(tu1), int(tv1))
-            depth[tv0 - v0:tv1 - v0, tu0 - u0:tu1 - u0] = d
-            axial[tv0 - v0:tv1 - v0, tu0 - u0:tu1 - u0] = sx
-        return depth, axial
+            hits = self._cylinder_hits(cyl, R_ned_cam, o, int(tu0), int(tv0), int(tu1), int(tv1), psf_sigma_px)
+            win = (slice(tv0 - v0, tv1 - v0), slice(tu0 - u0, tu1 - u0))
+            depth[win] = hits.depth
+            t_paint[win] = hits.t_paint
+            axial[win] = hits.s_paint
+            cov[win] = hits.coverage
+        return out
 
     def _outside_depth_fov(self, z: F32) -> npt.NDArray[np.bool_]:
         """Pixels the depth camera does not see (``DepthModel.depth_hfov_deg`` etc.): the bands along the
@@ -382,52 +453,61 @@ class Renderer:
         sky = np.array([235.0, 205.0, 170.0], np.float32)
         color[~ground] = sky
         depth = tg.copy()
+        fog_vis = self.scene.fog_visibility_m
+        fog_col = np.array(_FOG_BGR, np.float32)
+        ray_len = np.sqrt(xn * xn + yn * yn + 1.0)  # range per unit depth
+        if math.isfinite(fog_vis):  # fog per surface: the ground and sky here, each cylinder as it is shaded
+            dist = np.where(np.isfinite(depth), depth, 1e6) * ray_len
+            keep = np.exp(-3.0 * dist / fog_vis)[..., None]
+            color = color * keep + fog_col * (1.0 - keep)
         obj = np.full((H, W), -1, np.int16)
         thin = np.zeros((H, W), bool)
         spec_mask = np.zeros((H, W), bool)
 
-        truths_full: list[int] = []
-        view_regions: list[tuple[int, int, int, int, F32, F32] | None] = []
-        for idx, cyl in enumerate(self._cyls):
-            b = self._project_bounds(cyl, R_cam_ned, o)
+        psf = float(eff.psf_sigma_px)
+        margin = math.ceil(3.0 * psf) + 1 if psf > 0 else 0
+        truths_full = [0] * len(self._cyls)
+        # paint far to near (by the distance of the nearest surface of the axis' centre), so a partly covered
+        # pixel blends over what lies behind it; coaxial sleeve over its conductor. Hits are z-buffered.
+        order = sorted(range(len(self._cyls)),
+                       key=lambda i: -(float(np.linalg.norm(self._cyls[i].c - o)) - self._cyls[i].r))
+        for idx in order:
+            cyl = self._cyls[idx]
+            b = self._project_bounds(cyl, R_cam_ned, o, margin)
             if b is None:
-                truths_full.append(0)
-                view_regions.append(None)
                 continue
             u0, v0, u1, v1 = b
             if not cyl.is_sleeve:  # conductors only matter inside the image
                 u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, W), min(v1, H)
                 if u0 >= u1 or v0 >= v1:
-                    truths_full.append(0)
-                    view_regions.append(None)
                     continue
             if cyl.is_sleeve:
-                dc, sc = self._cylinder_hits(cyl, R, o, u0, v0, u1, v1)
+                hits = self._cylinder_hits(cyl, R, o, u0, v0, u1, v1, psf)
             else:
-                dc, sc = self._long_cylinder_hits(cyl, R, o, u0, v0, u1, v1)
-            truths_full.append(int(np.isfinite(dc).sum()))
-            view_regions.append((u0, v0, u1, v1, dc, sc))
+                hits = self._long_cylinder_hits(cyl, R, o, u0, v0, u1, v1, psf)
+            truths_full[idx] = int(np.isfinite(hits.depth).sum())
             # paste the in-image part
             iu0, iv0, iu1, iv1 = max(u0, 0), max(v0, 0), min(u1, W), min(v1, H)
             if iu0 >= iu1 or iv0 >= iv1:
                 continue
-            sub = dc[iv0 - v0:iv1 - v0, iu0 - u0:iu1 - u0]
-            ssub = sc[iv0 - v0:iv1 - v0, iu0 - u0:iu1 - u0]
+            win = (slice(iv0 - v0, iv1 - v0), slice(iu0 - u0, iu1 - u0))
+            sub = hits.depth[win]
+            tsub = hits.t_paint[win]
             cur = depth[iv0:iv1, iu0:iu1]
-            front = sub < cur
-            if not front.any():
+            paint = tsub < cur  # covered (at all) and in front of what is there
+            front = sub < cur  # pixel-centre hits in front: depth, mask and truth
+            if not paint.any():
                 continue
-            cur[front] = sub[front]
-            obj[iv0:iv1, iu0:iu1][front] = idx
-            # shading, only on the pixels this cylinder won
-            fy, fx = np.nonzero(front)
-            zf = sub[fy, fx]
-            sf = ssub[fy, fx]
+            fy, fx = np.nonzero(paint)
+            zf = tsub[fy, fx]
+            sf = hits.s_paint[win][fy, fx]
+            cf = hits.coverage[win][fy, fx]
             xs = self._xn[iu0 + fx]
             ys = self._yn[iv0 + fy]
             d_ned = np.stack([Rf[i, 0] * xs + Rf[i, 1] * ys + Rf[i, 2] for i in range(3)], axis=-1)
             p = o.astype(np.float32) + zf[:, None] * d_ned
-            n = (p - cyl.c.astype(np.float32) - sf[:, None] * cyl.a.astype(np.float32)) / max(cyl.r, 1e-6)
+            n = p - cyl.c.astype(np.float32) - sf[:, None] * cyl.a.astype(np.float32)
+            n /= np.sqrt((n * n).sum(-1, keepdims=True)) + np.float32(1e-9)
             sun32 = sun.astype(np.float32)
             lam = np.clip(n @ sun32, 0.0, 1.0)
             view = -d_ned / np.sqrt((d_ned * d_ned).sum(-1, keepdims=True))
@@ -439,12 +519,21 @@ class Renderer:
             # sky reflection on the metal: normals facing up see the bright sky
             env = np.clip(-n[:, 2], 0.0, 1.0) * (0.35 if cyl.is_sleeve else 0.1)
             shade = (0.3 + 0.6 * lam + env)[:, None] * cyl.albedo.astype(np.float32) + 255.0 * spec[:, None]
+            if math.isfinite(fog_vis):
+                keep_f = np.exp(-3.0 * zf * np.sqrt(xs * xs + ys * ys + 1.0) / fog_vis)[:, None]
+                shade = shade * keep_f + fog_col * (1.0 - keep_f)
             gy_i, gx_i = iv0 + fy, iu0 + fx
-            color[gy_i, gx_i] = shade
+            color[gy_i, gx_i] = cf[:, None] * shade + (1.0 - cf[:, None]) * color[gy_i, gx_i]
             # thin surfaces (projected diameter in pixels) and specular highlights lose depth
-            diam_px = (2 * cyl.r * K.fx_px) / np.maximum(zf, 1e-3)
-            thin[gy_i, gx_i] = diam_px < dm.thin_px
-            spec_mask[gy_i, gx_i] = spec > 0.6
+            hy, hx = np.nonzero(front)
+            zh = sub[hy, hx]
+            cur[hy, hx] = zh
+            obj[iv0:iv1, iu0:iu1][hy, hx] = idx
+            diam_px = (2 * cyl.r * K.fx_px) / np.maximum(zh, 1e-3)
+            thin[iv0 + hy, iu0 + hx] = diam_px < dm.thin_px
+            spec_hit = np.zeros(paint.shape, bool)
+            spec_hit[fy, fx] = spec > 0.6
+            spec_mask[iv0 + hy, iu0 + hx] = spec_hit[hy, hx]
 
         # ground truth for the sleeves
         truths = []
@@ -467,13 +556,6 @@ class Renderer:
             truths.append(SleeveTruth(box, frac, n_vis, sg.p_ned_m, sg.yaw_rad, sg.length_m, sg.diameter_m))
 
         true_depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
-
-        # fog
-        if math.isfinite(self.scene.fog_visibility_m):
-            dist = np.where(np.isfinite(depth), depth, 1e6) * np.sqrt(xn * xn + yn * yn + 1.0)
-            keep = np.exp(-3.0 * dist / self.scene.fog_visibility_m)[..., None]
-            fog_col = np.array([200.0, 200.0, 200.0], np.float32)
-            color = color * keep + fog_col * (1.0 - keep)
 
         # image effects
         color *= eff.exposure_gain
