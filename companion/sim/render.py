@@ -501,7 +501,7 @@ class Renderer:
             fy, fx = np.nonzero(paint)
             zf = tsub[fy, fx]
             sf = hits.s_paint[win][fy, fx]
-            cf = hits.coverage[win][fy, fx]
+            cov_f = hits.coverage[win][fy, fx]
             xs = self._xn[iu0 + fx]
             ys = self._yn[iv0 + fy]
             d_ned = np.stack([Rf[i, 0] * xs + Rf[i, 1] * ys + Rf[i, 2] for i in range(3)], axis=-1)
@@ -523,7 +523,7 @@ class Renderer:
                 keep_f = np.exp(-3.0 * zf * np.sqrt(xs * xs + ys * ys + 1.0) / fog_vis)[:, None]
                 shade = shade * keep_f + fog_col * (1.0 - keep_f)
             gy_i, gx_i = iv0 + fy, iu0 + fx
-            color[gy_i, gx_i] = cf[:, None] * shade + (1.0 - cf[:, None]) * color[gy_i, gx_i]
+            color[gy_i, gx_i] = cov_f[:, None] * shade + (1.0 - cov_f[:, None]) * color[gy_i, gx_i]
             # thin surfaces (projected diameter in pixels) and specular highlights lose depth
             hy, hx = np.nonzero(front)
             zh = sub[hy, hx]
