@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
 
 from companion.cli import main
+from companion.sim.render import RENDERER_VERSION
 
 try:
     from tests.test_camera_cli import one_error_line, recording
@@ -138,6 +140,14 @@ def test_dataset_synth_adds_shards_of_one_set_but_refuses_to_mix_sets(tmp_path: 
         line = one_error_line(capsys)
         assert str(out) in line and "another set" in line and why in line, line
     assert sorted(p.name for p in (out / "images").iterdir()) == names  # nothing added
+    manifest = json.loads((out / "dataset.json").read_text())
+    older = {k: v for k, v in manifest.items() if k != "renderer"}  # made before renderer 2 (no such key)
+    (out / "dataset.json").write_text(json.dumps(older))
+    assert synth("--seed", "5", "--start", "2") == 2
+    line = one_error_line(capsys)
+    assert "another set" in line and "renderer None" in line and f"{RENDERER_VERSION}" in line, line
+    (out / "dataset.json").write_text(json.dumps(manifest))
+    assert sorted(p.name for p in (out / "images").iterdir()) == names
     (out / "dataset.json").unlink()  # a set written before the manifest: the image names tell its seed
     assert synth("--seed", "1") == 2
     assert "s5_000000.png" in one_error_line(capsys)
