@@ -239,7 +239,7 @@ def test_the_coverage_of_a_sub_pixel_conductor_integrates_to_its_projected_width
     cols = hits.coverage[:, 100:W - 100].sum(axis=0)
     # the line crosses the rows at 3 deg: a column's profile is 1/cos(3 deg) longer than the normal one; a
     # Gaussian of sigma 0.5 px sampled at pixel centres sums to 1 within a few percent, wherever it is centred
-    assert np.allclose(cols, width_px / math.cos(math.radians(3.0)), rtol=0.05)
+    assert np.allclose(cols, width_px / math.cos(math.radians(3.0)), rtol=0.02)
 
 
 def test_a_sub_pixel_conductor_renders_continuous_with_the_psf_and_broken_without_it():
@@ -281,3 +281,44 @@ def test_the_psf_changes_colour_only_at_edges_and_never_depth_or_truth():
     assert on_cylinders.sum() > 500 and (far & (z > 5.0)).sum() > 100_000
     # (within rounding; a highlight's shininess of 60 turns a float32 rounding of the normal into a few levels)
     assert diff[far].max() <= 5 and (diff[far] > 1).mean() < 1e-4
+
+
+@pytest.mark.parametrize("pose", [
+    ((0.9, 0.6, 6.0), (0.0, 0.0, 0.3)),  # far, off-centre
+    ((0.5, -0.4, 1.5), (0.15, 0.35, 0.8)),  # near and oblique: the ray meets the axis at a slant
+])
+def test_as_the_psf_shrinks_the_half_covered_pixels_are_the_pixel_centre_hits(pose):
+    """The blurred silhouette is centred on the hard one, ends included (an end tested at the axis' closest
+    approach instead of the front surface would sit a few pixels off on oblique rays)."""
+    (dx, dy, up), (roll, pitch, yaw) = pose
+    r = Renderer(_scene(0.4), seed=1)
+    cyl = next(c for c in r._cyls if c.is_sleeve)
+    R, pc = camera_pose_ned((SLEEVE_P[0] + dx, SLEEVE_P[1] + dy, SLEEVE_P[2] - up),
+                            quat_from_euler(roll, pitch, yaw), R_BODY_CAM_DOWN, (0, 0, 0))
+    hits = r._cylinder_hits(cyl, R, pc, 0, 0, r.K.width_px, r.K.height_px, 0.02)
+    hit = np.isfinite(hits.depth)
+    assert hit.sum() > 150
+    assert ((hits.coverage > 0.5) != hit).sum() <= 0.02 * hit.sum()
+
+
+@pytest.mark.parametrize("u_px", [424.0, 40.0])
+def test_the_psf_has_its_width_in_pixels_across_the_image(u_px):
+    """The profile across a sub-pixel conductor is the PSF (variance sigma^2 + width^2 / 12), at the centre
+    and near the left edge where a metre spans fewer pixels."""
+    K = d455_intrinsics()
+    height = 20.0
+    # a north-south conductor, nose north (image right = east): a vertical line at column u_px
+    x_off = (u_px - K.cx_px) / K.fx_px * height
+    scene = SceneSpec((), (ConductorGeom((0.0, 0.0, 0.0), 0.0, 0.02),))
+    r = Renderer(scene, seed=1)
+    R, pc = camera_pose_ned((0.0, -x_off, -height), quat_from_euler(0, 0, 0), R_BODY_CAM_DOWN, (0, 0, 0))
+    hits = r._long_cylinder_hits(r._cyls[0], R, pc, 0, 0, K.width_px, K.height_px, 0.5)
+    rows = hits.coverage[200:280]
+    u = np.arange(K.width_px, dtype=np.float64)
+    mass = rows.sum(axis=1)
+    mean = (rows * u).sum(axis=1) / mass
+    var = (rows * (u[None, :] - mean[:, None]) ** 2).sum(axis=1) / mass
+    z = height  # depth of the conductor along the optical axis
+    width_px = 0.02 * K.fx_px / z
+    assert np.allclose(mean, u_px, atol=1.0)
+    assert np.allclose(np.sqrt(var), math.sqrt(0.25 + width_px**2 / 12), rtol=0.08)

@@ -59,7 +59,9 @@ _FOG_BGR = (200.0, 200.0, 200.0)
 # Bumped when the same (seed, frame) renders differently, so a data set directory is never a mix of two
 # renderers (``companion dataset synth`` refuses to add frames to a set made by another one).
 # 2: anti-aliased conductors and sleeves (``ImageEffects.psf_sigma_px``), fog per surface.
-RENDERER_VERSION = 2
+# 3: the anti-aliased sleeve ends where its mask ends (the front surface point, not the axis' closest
+#    approach), the PSF its width in pixels across the whole image, the line distance without cancellation.
+RENDERER_VERSION = 3
 
 
 def _erf(x: F32) -> F32:
@@ -323,22 +325,35 @@ class Renderer:
         if psf_sigma_px <= 0.0 or C < 0:
             cov = hit.astype(np.float32)
             return _Hits(depth, depth, s.astype(np.float32), cov)
-        # closest approach of the ray to the axis: t_c minimises |w_perp + t d_perp|^2 = A t^2 + B t + Cw
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t_c = np.where(A > 1e-12, -B / (2.0 * A), np.inf).astype(np.float32)
-        d_min = np.sqrt(np.maximum(Cw + B * t_c / 2.0, 0.0)).astype(np.float32)
-        s_c = (wa + t_c * da).astype(np.float32)
-        # the PSF in metres at that depth, across the axis and (foreshortened) along it
-        sig_m = np.maximum(np.float32(psf_sigma_px / self.K.fx_px) * t_c * np.sqrt(dd), np.float32(1e-9))
-        sin_th = np.sqrt(np.maximum(A / dd, 0.04))
-        r = np.float32(cyl.r)
-        h = np.float32(cyl.half_len)
-        cov = (_gauss_interval(d_min - r, d_min + r, sig_m)
-               * _gauss_interval(s_c - h, s_c + h, sig_m / sin_th))
-        cov = np.where(np.isfinite(t_c) & (t_c > 1e-3), cov, 0.0).astype(np.float32)
-        cov = np.where(cov > 1e-3, cov, 0.0).astype(np.float32)
-        t_paint = np.where(hit, t, np.where(cov > 0, t_c, np.inf)).astype(np.float32)
-        s_paint = np.where(hit, s, s_c).astype(np.float32)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            # Closest approach of the ray to the axis line: t_c minimises |w_perp + t d_perp|^2 = A t^2 + B t
+            # + |w_perp|^2. The signed distance between the two lines is D.m / sqrt(A), m = R^T (a x w)
+            # (no cancellation, unlike |w_perp|^2 - B^2 / 4A in float32 at tens of metres).
+            m = (R_ned_cam.T @ np.cross(cyl.a, w - wa * cyl.a)).astype(np.float32)
+            num = m[0] * xn + m[1] * yn + m[2]
+            rA = np.sqrt(np.maximum(A, 1e-12))
+            delta = num / rA
+            t_c = -dw / A
+            # the front surface point (t_f = t_c where the ray passes outside the radius): its axial
+            # coordinate is the one the pixel-centre hit tests, so the blurred ends sit where the mask ends
+            r = np.float32(cyl.r)
+            t_f = t_c - np.sqrt(np.maximum(r * r - delta * delta, 0.0)) / rA
+            s_f = wa + t_f * da
+            # metres per pixel: the image gradients of the distance and of the axial coordinate (analytic)
+            Ax, Ay = xn - da * ra[0], yn - da * ra[1]  # half the derivatives of A in x_n, y_n
+            gdx = (m[0] - delta * Ax / rA) / rA / np.float32(self.K.fx_px)
+            gdy = (m[1] - delta * Ay / rA) / rA / np.float32(self.K.fy_px)
+            sc_x = (-(rw[0] * da + dw * ra[0]) + 2.0 * dw * da * Ax / A) / A / np.float32(self.K.fx_px)
+            sc_y = (-(rw[1] * da + dw * ra[1]) + 2.0 * dw * da * Ay / A) / A / np.float32(self.K.fy_px)
+            psf = np.float32(psf_sigma_px)
+            sig_d = np.maximum(psf * np.sqrt(gdx * gdx + gdy * gdy), np.float32(1e-9))
+            sig_s = np.maximum(psf * np.sqrt(sc_x * sc_x + sc_y * sc_y), np.float32(1e-9))
+            h = np.float32(cyl.half_len)
+            cov = (_gauss_interval(delta - r, delta + r, sig_d) * _gauss_interval(s_f - h, s_f + h, sig_s))
+            ok = (A > 1e-12) & np.isfinite(cov) & (t_f > 1e-3)
+        cov = np.where(ok & (cov > 1e-3), cov, 0.0).astype(np.float32)
+        t_paint = np.where(hit, t, np.where(cov > 0, t_f, np.inf)).astype(np.float32)
+        s_paint = np.where(hit, s, s_f).astype(np.float32)
         return _Hits(depth, t_paint, s_paint, cov)
 
     def _long_cylinder_hits(self, cyl: _Cyl, R_ned_cam: F64, o: F64, u0: int, v0: int, u1: int, v1: int,
@@ -481,13 +496,22 @@ class Renderer:
                 u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, W), min(v1, H)
                 if u0 >= u1 or v0 >= v1:
                     continue
-            if cyl.is_sleeve:
-                hits = self._cylinder_hits(cyl, R, o, u0, v0, u1, v1, psf)
-            else:
-                hits = self._long_cylinder_hits(cyl, R, o, u0, v0, u1, v1, psf)
-            truths_full[idx] = int(np.isfinite(hits.depth).sum())
-            # paste the in-image part
             iu0, iv0, iu1, iv1 = max(u0, 0), max(v0, 0), min(u1, W), min(v1, H)
+            if not cyl.is_sleeve:
+                hits = self._long_cylinder_hits(cyl, R, o, u0, v0, u1, v1, psf)
+                truths_full[idx] = int(np.isfinite(hits.depth).sum())
+            else:
+                inside = (iu0, iv0, iu1, iv1) == (u0, v0, u1, v1)
+                if not inside:  # the unclipped silhouette needs its hits only, the coverage the image part
+                    unclipped = self._cylinder_hits(cyl, R, o, u0, v0, u1, v1, 0.0)
+                    truths_full[idx] = int(np.isfinite(unclipped.depth).sum())
+                    if iu0 >= iu1 or iv0 >= iv1:
+                        continue
+                    u0, v0, u1, v1 = iu0, iv0, iu1, iv1
+                hits = self._cylinder_hits(cyl, R, o, u0, v0, u1, v1, psf)
+                if inside:
+                    truths_full[idx] = int(np.isfinite(hits.depth).sum())
+            # paste the in-image part
             if iu0 >= iu1 or iv0 >= iv1:
                 continue
             win = (slice(iv0 - v0, iv1 - v0), slice(iu0 - u0, iu1 - u0))
