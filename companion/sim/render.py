@@ -82,8 +82,9 @@ def _gauss_interval(lo: F32, hi: F32, sigma: F32) -> F32:
 @dataclass(frozen=True, eq=False)
 class _Hits:
     """A cylinder cast over a pixel window: ``depth`` of the pixel-centre hit (inf = miss), the depth and
-    axial coordinate to shade with (the hit, else the ray's closest approach to the axis; inf where the
-    coverage is nil) and the pixel coverage in [0, 1]."""
+    axial coordinate to shade with (the hit, else the front surface point, which is the ray's closest
+    approach to the axis where the ray passes outside the radius; inf where the coverage is nil) and the
+    pixel coverage in [0, 1]."""
     depth: F32
     t_paint: F32
     s_paint: F32
@@ -294,7 +295,8 @@ class Renderer:
     def _cylinder_hits(self, cyl: _Cyl, R_ned_cam: F64, o: F64, u0: int, v0: int, u1: int, v1: int,
                        psf_sigma_px: float) -> _Hits:
         """Cast the cylinder over the pixel window: pixel-centre hits and, for ``psf_sigma_px`` > 0, the
-        coverage of each pixel (Gaussian PSF across the axis times along it, at the ray's closest approach)."""
+        coverage of each pixel (Gaussian PSF across the axis at the ray-axis distance, times along it at the
+        front surface point's axial coordinate)."""
         xn = ((np.arange(u0, u1, dtype=np.float32) - self.K.cx_px) / self.K.fx_px)[None, :]
         yn = ((np.arange(v0, v1, dtype=np.float32) - self.K.cy_px) / self.K.fy_px)[:, None]
         R = R_ned_cam.astype(np.float32)
@@ -470,9 +472,8 @@ class Renderer:
         depth = tg.copy()
         fog_vis = self.scene.fog_visibility_m
         fog_col = np.array(_FOG_BGR, np.float32)
-        ray_len = np.sqrt(xn * xn + yn * yn + 1.0)  # range per unit depth
         if math.isfinite(fog_vis):  # fog per surface: the ground and sky here, each cylinder as it is shaded
-            dist = np.where(np.isfinite(depth), depth, 1e6) * ray_len
+            dist = np.where(np.isfinite(depth), depth, 1e6) * np.sqrt(xn * xn + yn * yn + 1.0)
             keep = np.exp(-3.0 * dist / fog_vis)[..., None]
             color = color * keep + fog_col * (1.0 - keep)
         obj = np.full((H, W), -1, np.int16)
