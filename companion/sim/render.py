@@ -498,26 +498,21 @@ class Renderer:
                 if u0 >= u1 or v0 >= v1:
                     continue
             iu0, iv0, iu1, iv1 = max(u0, 0), max(v0, 0), min(u1, W), min(v1, H)
-            if not cyl.is_sleeve:
-                hits = self._long_cylinder_hits(cyl, R, o, u0, v0, u1, v1, psf)
-                truths_full[idx] = int(np.isfinite(hits.depth).sum())
-            else:
-                inside = (iu0, iv0, iu1, iv1) == (u0, v0, u1, v1)
-                if not inside:  # the unclipped silhouette needs its hits only, the coverage the image part
-                    unclipped = self._cylinder_hits(cyl, R, o, u0, v0, u1, v1, 0.0)
-                    truths_full[idx] = int(np.isfinite(unclipped.depth).sum())
-                    if iu0 >= iu1 or iv0 >= iv1:
-                        continue
-                    u0, v0, u1, v1 = iu0, iv0, iu1, iv1
+            if cyl.is_sleeve and (iu0, iv0, iu1, iv1) != (u0, v0, u1, v1):
+                # a clipped sleeve: its unclipped silhouette needs the hit count only, the image part coverage
+                unclipped = self._cylinder_hits(cyl, R, o, u0, v0, u1, v1, 0.0)
+                truths_full[idx] = int(np.isfinite(unclipped.depth).sum())
+                if iu0 >= iu1 or iv0 >= iv1:
+                    continue
+                u0, v0, u1, v1 = iu0, iv0, iu1, iv1
                 hits = self._cylinder_hits(cyl, R, o, u0, v0, u1, v1, psf)
-                if inside:
-                    truths_full[idx] = int(np.isfinite(hits.depth).sum())
-            # paste the in-image part
-            if iu0 >= iu1 or iv0 >= iv1:
-                continue
-            win = (slice(iv0 - v0, iv1 - v0), slice(iu0 - u0, iu1 - u0))
-            sub = hits.depth[win]
-            tsub = hits.t_paint[win]
+            else:  # a sleeve inside the image, or a conductor (already clipped to it)
+                cast = self._cylinder_hits if cyl.is_sleeve else self._long_cylinder_hits
+                hits = cast(cyl, R, o, u0, v0, u1, v1, psf)
+                truths_full[idx] = int(np.isfinite(hits.depth).sum())
+            # paste the in-image part (u0..v1 is that part now)
+            sub = hits.depth
+            tsub = hits.t_paint
             cur = depth[iv0:iv1, iu0:iu1]
             paint = tsub < cur  # covered (at all) and in front of what is there
             front = sub < cur  # pixel-centre hits in front: depth, mask and truth
@@ -525,8 +520,8 @@ class Renderer:
                 continue
             fy, fx = np.nonzero(paint)
             zf = tsub[fy, fx]
-            sf = hits.s_paint[win][fy, fx]
-            cov_f = hits.coverage[win][fy, fx]
+            sf = hits.s_paint[fy, fx]
+            cov_f = hits.coverage[fy, fx]
             xs = self._xn[iu0 + fx]
             ys = self._yn[iv0 + fy]
             d_ned = np.stack([Rf[i, 0] * xs + Rf[i, 1] * ys + Rf[i, 2] for i in range(3)], axis=-1)
@@ -550,15 +545,14 @@ class Renderer:
             gy_i, gx_i = iv0 + fy, iu0 + fx
             color[gy_i, gx_i] = cov_f[:, None] * shade + (1.0 - cov_f[:, None]) * color[gy_i, gx_i]
             # thin surfaces (projected diameter in pixels) and specular highlights lose depth
-            hy, hx = np.nonzero(front)
+            is_hit = front[fy, fx]  # the painted pixels whose centre this cylinder wins (front <= paint)
+            hy, hx = fy[is_hit], fx[is_hit]
             zh = sub[hy, hx]
             cur[hy, hx] = zh
             obj[iv0:iv1, iu0:iu1][hy, hx] = idx
             diam_px = (2 * cyl.r * K.fx_px) / np.maximum(zh, 1e-3)
             thin[iv0 + hy, iu0 + hx] = diam_px < dm.thin_px
-            spec_hit = np.zeros(paint.shape, bool)
-            spec_hit[fy, fx] = spec > 0.6
-            spec_mask[iv0 + hy, iu0 + hx] = spec_hit[hy, hx]
+            spec_mask[iv0 + hy, iu0 + hx] = spec[is_hit] > 0.6
 
         # ground truth for the sleeves
         truths = []
