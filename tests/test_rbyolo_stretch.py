@@ -160,3 +160,10 @@ def test_training_refuses_a_bad_stretch_option_before_loading_any_data(tmp_path:
         train_detector.main(args)
     assert not (tmp_path / "run").exists()
 
+
+
+def test_training_refuses_a_bad_stem_width_before_loading_any_data(tmp_path: Path) -> None:
+    args = ["--data", str(tmp_path / "no-such-set"), "--out", str(tmp_path / "run"), "--stem-ch", "0"]
+    with pytest.raises(SystemExit, match="--stem-ch: expected a positive number of channels, got 0"):
+        train_detector.main(args)
+    assert not (tmp_path / "run").exists()

@@ -132,3 +132,14 @@ def test_the_command_says_which_directory_has_no_images(tmp_path: Path) -> None:
     (tmp_path / "empty" / "images").mkdir(parents=True)
     with pytest.raises(SystemExit, match=r"empty/images: no \.png images"):
         main(["--onnx", str(path), "--calib", str(tmp_path / "empty"), "--out", str(tmp_path / "x.pt")])
+
+
+def test_a_model_with_a_wider_stem_comes_back_from_its_export(tmp_path: Path) -> None:
+    spec = ModelSpec(block="rep", width=0.125, depth=0.33, head_ch=32, stem_ch=16)
+    m = trained_like(spec).eval()
+    path = export_model(m, tmp_path / "stem.onnx", (64, 96), fuse=True)
+    f = fused_from_onnx(path)
+    assert f.spec == spec and f.b0.conv.out_channels == 16
+    x = torch.rand(2, 3, 64, 96)
+    with torch.no_grad():
+        assert torch.allclose(f(x), m(x), atol=1e-4, rtol=1e-5)

@@ -84,3 +84,43 @@ def test_the_command_writes_a_checkpoint_the_trainer_and_exporter_load(tmp_path:
     x = torch.rand(1, 3, 64, 96)
     with torch.no_grad():
         assert torch.allclose(m(x), w(x), atol=1e-4, rtol=1e-5)
+
+
+def test_a_wider_stem_alone_gives_the_same_outputs_and_its_new_channels_learn() -> None:
+    m = _trained_like(SPEC).train()
+    w = widen(m, 0.125, 32, stem_ch=16).train()
+    assert w.spec.stem_ch == 16 and w.b0.conv.out_channels == 16 and w.b1.conv.in_channels == 16
+    assert w.b1.conv.out_channels == m.b1.conv.out_channels  # nothing else widened
+    x = torch.rand(2, 3, 64, 96)
+    ra, rb = m(x), w(x)
+    for k in ("box", "cls", "angle"):
+        assert torch.allclose(ra[k], rb[k], atol=1e-4, rtol=1e-5), k
+    rb["cls"].sum().backward()
+    g = w.b0.conv.weight.grad
+    assert g is not None and float(g[8:].abs().sum()) > 0.0
+    with torch.no_grad():
+        assert torch.allclose(m.eval()(x), w.eval().fuse()(x), atol=1e-4, rtol=1e-5)
+
+
+def test_the_stem_is_kept_by_default_and_never_narrowed() -> None:
+    m = widen(_trained_like(SPEC).eval(), 0.125, 32, stem_ch=24)
+    assert widen(m, 0.125, 48).spec.stem_ch == 24
+    with pytest.raises(ValueError, match="cannot narrow the stem"):
+        widen(m, 0.125, 48, stem_ch=16)
+    with pytest.raises(ValueError, match="stem_ch"):
+        ModelSpec(block="rep", width=0.125, stem_ch=0)
+
+
+def test_the_command_widens_the_stem(tmp_path: Path) -> None:
+    from export_onnx import load_checkpoint
+
+    m = _trained_like(SPEC).eval()
+    ck = tmp_path / "narrow.pt"
+    torch.save({"spec": SPEC.to_dict(), "ema": m.state_dict(), "info": {}}, ck)
+    out = tmp_path / "stem.pt"
+    assert main(["--ckpt", str(ck), "--width", "0.125", "--head-ch", "32", "--stem-ch", "16", "--out", str(out)]) == 0
+    w, _ = load_checkpoint(out)
+    assert w.spec == ModelSpec(block="rep", width=0.125, depth=0.33, head_ch=32, stem_ch=16)
+    x = torch.rand(1, 3, 64, 96)
+    with torch.no_grad():
+        assert torch.allclose(m(x), w(x), atol=1e-4, rtol=1e-5)

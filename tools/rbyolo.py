@@ -403,12 +403,18 @@ class ModelSpec:
     nc: int = 1
     reg_max: int = 16
     head_ch: int | None = None  # None: the ultralytics rule
+    # channels of the first (stride-2) conv; None: the width rule (8 at width 0.125). It is the one layer
+    # that can be widened at almost no cost in latency (its input has 3 channels), and it sees the sleeve
+    # at the finest scale the graph has
+    stem_ch: int | None = None
     dfl_offset: float = 0.5
     # input contrast stretch (``ContrastStretch``): None = off (the input goes straight to the backbone)
     stretch_ref: float | None = None
     stretch_max: float = 6.0
 
     def __post_init__(self) -> None:
+        if self.stem_ch is not None and not (isinstance(self.stem_ch, int) and self.stem_ch >= 1):
+            raise ValueError(f"stem_ch must be a positive int or None, got {self.stem_ch!r}")
         if self.stretch_ref is not None and not (self.stretch_ref > 0 and self.stretch_max >= 1):
             raise ValueError(
                 f"stretch_ref must be > 0 and stretch_max >= 1, got {self.stretch_ref!r}, {self.stretch_max!r}"
@@ -439,6 +445,8 @@ class OBBModel(nn.Module):
             return RepBlock(c1, c2, nrep(n))
 
         c64, c128, c256, c512, c1024 = ch(64), ch(128), ch(256), ch(512), ch(1024)
+        if spec.stem_ch is not None:
+            c64 = spec.stem_ch
         # backbone (layers 0-9)
         self.b0 = CBS(3, c64, 3, 2)  # P1/2
         self.b1 = CBS(c64, c128, 3, 2)  # P2/4

@@ -339,13 +339,16 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    try:  # before the (minutes long) data loading, before anything is written:
-        # a bad option fails at once, in one line
+    # before the (minutes long) data loading, before anything is written: a bad option fails at once, in one line
+    if args.stem_ch is not None and args.stem_ch < 1:
+        raise SystemExit(f"--stem-ch: expected a positive number of channels, got {args.stem_ch}")
+    try:
         spec = ModelSpec(
             block=args.block,
             width=args.width,
             depth=args.depth,
             head_ch=args.head_ch,
+            stem_ch=args.stem_ch,
             stretch_ref=args.stretch_ref,
             stretch_max=args.stretch_max,
         )
@@ -483,6 +486,8 @@ def build_argparser() -> argparse.ArgumentParser:
     ap.add_argument("--width", type=float, default=0.125)
     ap.add_argument("--depth", type=float, default=0.33)
     ap.add_argument("--head-ch", type=int, default=32)
+    ap.add_argument("--stem-ch", type=int, default=None,
+                    help="channels of the first conv (default: the width rule, 8 at width 0.125)")
     ap.add_argument("--stretch-ref", type=float, default=None,
                     help="input contrast stretch: images with less contrast (std) than this are stretched to it "
                     "(rbyolo.ContrastStretch; default off)")

@@ -117,8 +117,9 @@ def _sppf(old: SPPF, new: SPPF, imap: Map, omap: Map) -> None:
     _cbs(old.cv2, new.cv2, _cat(*[(c_old, c_new)] * 4), omap)
 
 
-def widen(model: OBBModel, width: float, head_ch: int) -> OBBModel:
-    """A model of ``width`` / ``head_ch`` that computes what ``model`` computes (see the module doc)."""
+def widen(model: OBBModel, width: float, head_ch: int, stem_ch: int | None = None) -> OBBModel:
+    """A model of ``width`` / ``head_ch`` (and ``stem_ch`` channels in the first conv; None: as ``model``)
+    that computes what ``model`` computes (see the module doc)."""
     s = model.spec
     if s.block != "rep":
         raise ValueError("only the RepBlock (block='rep') model can be widened")
@@ -126,9 +127,14 @@ def widen(model: OBBModel, width: float, head_ch: int) -> OBBModel:
         raise ValueError(f"cannot narrow: width {s.width} -> {width}, head_ch {s.head_ch} -> {head_ch}")
     if s.head_ch is None:
         raise ValueError("the model must have an explicit head_ch")
-    spec = ModelSpec(**{**s.to_dict(), "width": width, "head_ch": head_ch})
+    spec = ModelSpec(**{**s.to_dict(), "width": width, "head_ch": head_ch,
+                         "stem_ch": s.stem_ch if stem_ch is None else stem_ch})
     new = OBBModel(spec).train(model.training)
     o, n = model, new
+    if new.b0.conv.out_channels < model.b0.conv.out_channels:
+        raise ValueError(
+            f"cannot narrow the stem: {model.b0.conv.out_channels} -> {new.b0.conv.out_channels} channels"
+        )
 
     def c(mod: nn.Module) -> int:
         if isinstance(mod, CBS):
@@ -180,15 +186,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ckpt", required=True, help="trained checkpoint (its EMA weights are widened)")
     ap.add_argument("--width", type=float, required=True)
     ap.add_argument("--head-ch", type=int, required=True)
+    ap.add_argument("--stem-ch", type=int, default=None,
+                    help="channels of the first conv (default: as the checkpoint; the width rule gives 8 at 0.125)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     ck: dict[str, Any] = torch.load(args.ckpt, map_location="cpu", weights_only=False)
     model = OBBModel(ModelSpec(**ck["spec"]))
     model.load_state_dict(ck["ema"] if ck.get("ema") is not None else ck["model"])
-    wide = widen(model.eval(), args.width, args.head_ch)
+    wide = widen(model.eval(), args.width, args.head_ch, args.stem_ch)
     info = {**ck.get("info", {}), "widened_from": str(args.ckpt), "widened_spec": ck["spec"]}
     save_init_checkpoint(wide, args.out, info)
-    print(f"{args.ckpt} ({ck['spec']['width']}/{ck['spec']['head_ch']}) -> {args.out} ({args.width}/{args.head_ch})")
+    print(
+        f"{args.ckpt} ({ck['spec']['width']}/{ck['spec']['head_ch']}/{ck['spec'].get('stem_ch')}) -> "
+        f"{args.out} ({args.width}/{args.head_ch}/{args.stem_ch})"
+    )
     return 0
 
 
