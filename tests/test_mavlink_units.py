@@ -174,6 +174,23 @@ def test_a_late_arm_retry_after_an_abort_is_still_a_repeat_of_the_arm() -> None:
     assert c.lookup(key, abort, 0, 300_000_000) == CommandDecision(0)  # the abort's own duplicate
 
 
+def test_a_retry_of_a_command_padded_with_nan_is_still_a_repeat() -> None:
+    """Ground stations fill unused parameters with NaN; NaN != NaN as floats, so a retry never matched its
+    first copy and a late arm retry after an abort re-armed."""
+    c = RetryCache(retry_window_s=3.0, duplicate_window_s=0.5)
+    key = (255, 190, 31010)
+    nan6 = (float("nan"),) * 6
+
+    def arm() -> tuple[float, ...]:
+        return (1.0, *(float(x) for x in nan6))  # new float objects each time, as decoded from the wire
+
+    c.remember(key, arm(), 0, 0, CommandDecision(0))
+    assert c.lookup(key, arm(), 1, 100_000_000) == CommandDecision(0)
+    c.remember(key, (0.0, *nan6), 0, 200_000_000, CommandDecision(0))
+    late = c.lookup(key, arm(), 2, 400_000_000)
+    assert late is not None and late.reason is not None and "superseded" in late.reason
+
+
 # ------------------------------------------------------------------------------------------------ history
 
 

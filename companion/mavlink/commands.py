@@ -7,6 +7,7 @@ the same answer again. ``RetryCache`` does that bookkeeping (pure; time is an ar
 
 from __future__ import annotations
 
+import struct
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -38,7 +39,14 @@ class CommandDecision:
 SUPERSEDED = CommandDecision(int(MavResult.TEMPORARILY_REJECTED),
                              "superseded by a later command from this station: send it again")
 
-_Entry = tuple[tuple[float, ...], int, int, CommandDecision]  # params, confirmation, t_ns, decision
+_Entry = tuple[bytes, int, int, CommandDecision]  # params (canonical), confirmation, t_ns, decision
+
+
+def _canonical(params: tuple[float, ...]) -> bytes:
+    """The parameters as bytes, so that equal parameters compare equal: NaN, which ground stations send for
+    unused parameters, is not equal to itself as a float (and hashes by object), so a retry of a command
+    padded with NaN would never match its first copy."""
+    return struct.pack(f"<{len(params)}d", *params)
 
 
 class RetryCache:
@@ -61,17 +69,18 @@ class RetryCache:
         self._retry_ns = int(retry_window_s * 1e9)
         self._dup_ns = int(duplicate_window_s * 1e9)
         self._max = max_entries
-        self._entries: OrderedDict[tuple[CommandKey, tuple[float, ...]], _Entry] = OrderedDict()
-        self._latest: OrderedDict[CommandKey, tuple[float, ...]] = OrderedDict()  # last decided params per key
+        self._entries: OrderedDict[tuple[CommandKey, bytes], _Entry] = OrderedDict()
+        self._latest: OrderedDict[CommandKey, bytes] = OrderedDict()  # last decided params per key
 
     @staticmethod
-    def _k(key: CommandKey, params: tuple[float, ...]) -> tuple[CommandKey, tuple[float, ...]]:
+    def _k(key: CommandKey, params: bytes) -> tuple[CommandKey, bytes]:
         return key, params
 
     def lookup(self, key: CommandKey, params: tuple[float, ...], confirmation: int,
                now_ns: int) -> CommandDecision | None:
         """The earlier decision if this is a repeat of the remembered command, else None."""
-        entry = self._entries.get(self._k(key, params))
+        p = _canonical(params)
+        entry = self._entries.get(self._k(key, p))
         if entry is None:
             return None
         _params, conf, t_ns, decision = entry
@@ -80,17 +89,18 @@ class RetryCache:
         duplicate = confirmation == conf and age_ns <= self._dup_ns
         if not (retry or duplicate):
             return None
-        self._entries[self._k(key, params)] = (params, max(conf, confirmation), now_ns, decision)
-        if self._latest.get(key, params) != params:
+        self._entries[self._k(key, p)] = (p, max(conf, confirmation), now_ns, decision)
+        if self._latest.get(key, p) != p:
             return SUPERSEDED
         return decision
 
     def remember(self, key: CommandKey, params: tuple[float, ...], confirmation: int, now_ns: int,
                  decision: CommandDecision) -> None:
-        k = self._k(key, params)
-        self._entries[k] = (params, confirmation, now_ns, decision)
+        p = _canonical(params)
+        k = self._k(key, p)
+        self._entries[k] = (p, confirmation, now_ns, decision)
         self._entries.move_to_end(k)
-        self._latest[key] = params
+        self._latest[key] = p
         self._latest.move_to_end(key)
         while len(self._entries) > self._max:
             self._entries.popitem(last=False)
