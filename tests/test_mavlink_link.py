@@ -553,6 +553,64 @@ async def test_positions_are_not_recorded_without_a_fresh_attitude() -> None:
             assert len(link._history) == 3
 
 
+@run_async
+async def test_a_retried_arm_padded_with_nan_after_an_abort_does_not_arm_again() -> None:
+    """arm (its ACK lost), abort, the arm's protocol retry: with NaN in the unused parameters the retry used
+    to be taken for a new arm and restarted the approach the operator had just aborted."""
+    calls: list[bool] = []
+
+    def handler(cmd: ApproachCommand) -> tuple[int, str | None]:
+        calls.append(cmd.arm)
+        return int(MavResult.ACCEPTED), None
+
+    nan6 = (float("nan"),) * 6
+    async with MavLink.from_url("udpin:127.0.0.1:0") as link:
+        link.set_command_handler(handler)
+        s, c = raw_sender(link.local_port())
+        with s:
+            s.send(c.command_long(1, 191, int(MavCmd.USER_1), 0, (1.0, *nan6)))
+            assert await asyncio.to_thread(recv_one_ack, s, c) == MavResult.ACCEPTED
+            s.send(c.command_long(1, 191, int(MavCmd.USER_1), 0, (0.0, *nan6)))
+            assert await asyncio.to_thread(recv_one_ack, s, c) == MavResult.ACCEPTED
+            s.send(c.command_long(1, 191, int(MavCmd.USER_1), 1, (1.0, *nan6)))
+            assert await asyncio.to_thread(recv_one_ack, s, c) == MavResult.TEMPORARILY_REJECTED
+            assert calls == [True, False]
+            assert link.stats.command_repeats == 1
+
+
+@run_async
+async def test_an_older_or_repeated_position_is_dropped_and_a_restart_starts_afresh() -> None:
+    """time_boot_ms orders the autopilot's samples: a reordered or duplicated datagram, stamped on arrival,
+    would otherwise pass as the current pose."""
+    q = (1.0, 0.0, 0.0, 0.0)
+    t = 100_000  # ms since the autopilot booted
+    async with MavLink(MavlinkConfig(url="udpin:127.0.0.1:0")) as link:
+        s, ap = raw_sender(link.local_port(), system_id=1, component_id=1)
+        with s:
+            s.send(ap.attitude_quaternion(t, q))
+            s.send(ap.local_position_ned(t, (5.0, 0.0, -10.0), (0.0, 0.0, 0.0)))
+            s.send(ap.local_position_ned(t + 20, (5.25, 0.0, -10.0), (0.0, 0.0, 0.0)))
+            assert await wait_until(lambda: len(link._history) == 2)
+            s.send(ap.local_position_ned(t - 100, (4.0, 0.0, -10.0), (0.0, 0.0, 0.0)))  # reordered
+            s.send(ap.local_position_ned(t + 20, (9.0, 0.0, -10.0), (0.0, 0.0, 0.0)))  # the same stamp again
+            s.send(ap.attitude_quaternion(t - 10, (0.0, 0.0, 0.0, 1.0)))  # an older attitude (yaw 180 deg)
+            s.send(ap.local_position_ned(t - 9_000, (3.0, 0.0, -10.0), (0.0, 0.0, 0.0)))  # 9 s back: still old
+            assert await wait_until(lambda: link.stats.samples_out_of_order == 4)
+            st = link.vehicle_state_latest()
+            assert st is not None and st.p_ned_m == (5.25, 0.0, -10.0) and st.yaw_rad == pytest.approx(0.0)
+            assert len(link._history) == 2 and link.stats.autopilot_restarts == 0
+            # the autopilot restarts (time_boot_ms from 100 s to 20 ms): nothing from before is kept, and its
+            # new positions wait for its new attitude
+            s.send(ap.local_position_ned(20, (0.0, 0.0, -1.0), (0.0, 0.0, 0.0)))
+            assert await wait_until(lambda: link.stats.autopilot_restarts == 1)
+            assert link.vehicle_state_latest() is None
+            s.send(ap.attitude_quaternion(20, q))
+            assert await wait_until(lambda: link.vehicle_state_latest() is not None)
+            st = link.vehicle_state_latest()
+            assert st is not None and st.p_ned_m == (0.0, 0.0, -1.0) and len(link._history) == 1
+            assert link.stats.samples_out_of_order == 4
+
+
 def _autopilot_heartbeat(ap: Codec, main_mode: int, sub_mode: int = 0) -> bytes:
     return ap.heartbeat(2, 12, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV_MODE_FLAG_SAFETY_ARMED,
                         encode_custom_mode(main_mode, sub_mode), 4)  # quadrotor, PX4, active

@@ -10,6 +10,9 @@ One object serves the daemon:
 - received messages are decoded in the event loop's receive callback; nothing there blocks.
 - time: every ``t_ns`` is the injectable ``clock()`` (default ``time.monotonic_ns``) read when the datagram
   arrived; PX4's ``time_boot_ms`` is kept as ``last_time_boot_ms`` but not used for ``VehicleState.t_ns``.
+  It orders the samples: a LOCAL_POSITION_NED or ATTITUDE_QUATERNION older than the last one of its kind
+  (reordered or duplicated on the way) is dropped (``stats.samples_out_of_order``); a step back of more than
+  10 s is taken as an autopilot restart (``stats.autopilot_restarts``: the states from before are dropped).
   A state's attitude is the ATTITUDE_QUATERNION with the same ``time_boot_ms`` when it follows at once (as
   the simulator sends them), else the latest one received before the position. A position is only recorded
   with a real attitude: before the first ATTITUDE_QUATERNION, or when the last one is older than
@@ -75,6 +78,12 @@ log = logging.getLogger(__name__)
 # (up to 45 deg of yaw at 30 deg/s over the 1.5 s heartbeat timeout this used to be).
 MAX_ATTITUDE_AGE_S = 0.2
 
+# PX4's ``time_boot_ms`` of LOCAL_POSITION_NED / ATTITUDE_QUATERNION only grows. A sample at or before the
+# last one (a datagram reordered or duplicated on the way) is older than what we hold and is dropped: stamped
+# with its arrival time it would pass as the current pose. A step back of more than this is the autopilot
+# restarting (or the 49-day wrap): the history before it is dropped and the samples are taken again.
+AUTOPILOT_RESTART_BACKSTEP_MS = 10_000
+
 Clock = Callable[[], int]
 CommandHandler = Callable[[ApproachCommand], tuple[int, str | None]]
 
@@ -132,6 +141,8 @@ class LinkStats:
     command_repeats: int = 0
     commands_ignored: int = 0
     positions_without_attitude: int = 0  # LOCAL_POSITION_NED not recorded: no fresh ATTITUDE_QUATERNION
+    samples_out_of_order: int = 0  # LOCAL_POSITION_NED / ATTITUDE_QUATERNION older than the last (dropped)
+    autopilot_restarts: int = 0  # time_boot_ms stepped back by more than AUTOPILOT_RESTART_BACKSTEP_MS
 
 
 class _Port:
@@ -186,6 +197,8 @@ class MavLink:
         self._landed_state = 0
         self.last_time_boot_ms: int | None = None
         self._lpn_time_boot_ms = -1
+        self._att_time_boot_ms = -1
+        self._history_len = history_len
         self._handler: CommandHandler = _default_handler
         self._retries = RetryCache()
         self._ack_waiters: dict[int, list[asyncio.Future[int | None]]] = {}
@@ -460,7 +473,10 @@ class MavLink:
             self._hb = (now_ns, int(msg.base_mode), int(msg.custom_mode), armed)
             self.stats.autopilot_heartbeats += 1
         elif mtype == "LOCAL_POSITION_NED":
-            self.last_time_boot_ms = self._lpn_time_boot_ms = int(msg.time_boot_ms)
+            tb = int(msg.time_boot_ms)
+            if not self._in_order(tb, self._lpn_time_boot_ms, strictly=True):
+                return
+            self.last_time_boot_ms = self._lpn_time_boot_ms = tb
             p = (float(msg.x), float(msg.y), float(msg.z))
             v = (float(msg.vx), float(msg.vy), float(msg.vz))
             q = self._q_ned_frd
@@ -475,10 +491,14 @@ class MavLink:
             self._pending = None
             self._history.append(VehicleState(now_ns, p, v, q))
         elif mtype == "ATTITUDE_QUATERNION":
+            tb = int(msg.time_boot_ms)
+            if not self._in_order(tb, self._att_time_boot_ms, strictly=False):
+                return
             try:
-                self._q_ned_frd = quat_normalize((msg.q1, msg.q2, msg.q3, msg.q4))
+                q_new = quat_normalize((msg.q1, msg.q2, msg.q3, msg.q4))
             except ValueError:
                 return
+            self._q_ned_frd, self._att_time_boot_ms = q_new, tb
             self._q_t_ns = now_ns
             same_sample = int(msg.time_boot_ms) == self._lpn_time_boot_ms
             pending, self._pending = self._pending, None
@@ -507,6 +527,27 @@ class MavLink:
             self.autopilot_texts.append((now_ns, int(msg.severity), text))
             del self.autopilot_texts[:-50]
             log.info("autopilot: %s", text)
+
+    def _in_order(self, tb_ms: int, last_ms: int, *, strictly: bool) -> bool:
+        """Whether an autopilot sample stamped ``tb_ms`` is newer than the last one of its kind (``last_ms``,
+        -1: none yet); equal counts as newer unless ``strictly``. A large step back is an autopilot restart:
+        everything held from before it is dropped and the sample is taken."""
+        if last_ms < 0 or tb_ms > last_ms or (tb_ms == last_ms and not strictly):
+            return True
+        if last_ms - tb_ms > AUTOPILOT_RESTART_BACKSTEP_MS:
+            self.stats.autopilot_restarts += 1
+            log.warning("mavlink: autopilot time_boot_ms went back from %d to %d ms: autopilot restarted? "
+                        "the vehicle states from before are dropped", last_ms, tb_ms)
+            self._history = StateHistory(self._history_len)
+            self._pending = None
+            self._q_ned_frd, self._q_t_ns = None, 0
+            self._lpn_time_boot_ms = self._att_time_boot_ms = -1
+            return True
+        self.stats.samples_out_of_order += 1
+        if self.stats.samples_out_of_order == 1:
+            log.warning("mavlink: an autopilot sample older than the last one (time_boot_ms %d after %d) was "
+                        "dropped: datagrams reordered or duplicated on the way", tb_ms, last_ms)
+        return False
 
     def _on_command(self, port: _Port, f: DecodedFrame, addr: Addr, now_ns: int) -> None:
         c = self.config
