@@ -267,12 +267,22 @@ def test_a_target_lost_just_under_the_abort_time_holds_and_at_the_abort_time_abo
         ({"estimate": estimate(p=(ARM_P[0] + CFG.max_radius_m + 1.0, ARM_P[1], SLEEVE_P[2]))}, "outside"),
         ({"estimate": estimate(p=(ARM_P[0], ARM_P[1], ARM_P[2] - CFG.max_radius_m))}, "outside"),
         ({"t_last_frame_ns": None}, "no camera frames"),
+        ({"t_last_frame_ns": NOW + SEC // 5}, "camera frames stamped 0.20 s in the future"),
+        ({"estimate": dataclasses.replace(estimate(), t_last_observation_ns=NOW + SEC)}, "in the future"),
     ],
 )
 def test_target_problems_are_named(change: dict[str, object], why: str) -> None:
     inputs = dataclasses.replace(nominal(S.POSITION_ADJUST), **change)  # type: ignore[arg-type]
     problem = target_problem(inputs, NOW, CFG)
     assert problem is not None and why in problem
+
+
+def test_a_stamp_a_little_ahead_of_the_tick_is_not_a_problem() -> None:
+    """A tick may read the clock just before the newest frame lands: 0.1 s ahead is still fresh."""
+    base = nominal(S.POSITION_ADJUST)
+    ahead = round(0.1 * SEC)
+    e = dataclasses.replace(base.estimate, t_last_observation_ns=NOW + ahead)  # type: ignore[type-var]
+    assert target_problem(dataclasses.replace(base, t_last_frame_ns=NOW + ahead, estimate=e), NOW, CFG) is None
 
 
 def test_offboard_is_requested_once_after_the_warmup_and_not_before() -> None:

@@ -125,6 +125,12 @@ def _age_s(now_ns: int, t_ns: int) -> float:
     return (now_ns - t_ns) * 1e-9
 
 
+# Frames and estimates are stamped on the same monotonic clock as ``now_ns``, at or before it (a tick may read
+# the clock a little before the newest frame lands). Stamped further ahead than this, the stamp is wrong, and
+# its age cannot say whether the data is fresh: bad data, so hold.
+MAX_FUTURE_STAMP_S = 0.1
+
+
 def _finite(*xs: float) -> bool:
     return all(math.isfinite(x) for x in xs)
 
@@ -167,10 +173,13 @@ def link_problem(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> st
 
 
 def frames_problem(t_last_frame_ns: int | None, now_ns: int, cfg: GuidanceConfig) -> str | None:
-    """Why the camera frames cannot be relied on now (none yet, or older than ``frame_stale_s``), or None."""
+    """Why the camera frames cannot be relied on now (none yet, older than ``frame_stale_s``, or stamped more
+    than ``MAX_FUTURE_STAMP_S`` ahead of ``now_ns``), or None."""
     if t_last_frame_ns is None:
         return "no camera frames"
     frame_age = _age_s(now_ns, t_last_frame_ns)
+    if frame_age < -MAX_FUTURE_STAMP_S:
+        return f"camera frames stamped {-frame_age:.2f} s in the future"
     if frame_age > cfg.frame_stale_s:
         return f"camera frames stale ({frame_age:.2f} s old)"
     return None
@@ -201,6 +210,8 @@ def target_problem(inputs: GuidanceInputs, now_ns: int, cfg: GuidanceConfig) -> 
     if not e.confident:
         return "sleeve estimate not confident"
     seen_age = e.age_s(now_ns)
+    if seen_age < -MAX_FUTURE_STAMP_S:
+        return f"sleeve estimate stamped {-seen_age:.2f} s in the future"
     if seen_age > cfg.frame_stale_s:
         return f"sleeve not seen for {seen_age:.2f} s"
     arm = inputs.arm_p_ned_m
