@@ -7,8 +7,9 @@ The envelope, for an approach armed at ``arm_p_ned_m`` with the sleeve believed 
   ``z_max = min(arm_z + max_radius_m, z_sleeve - min_clearance_m - max(0, dock_point_body_z))``
   (never closer than ``min_clearance_m`` above the sleeve *estimate*, for the body origin and the docking
   point alike; the clearance applies everywhere, not only near the sleeve. Above the real sleeve it is less
-  by the estimate's error, which guidance bounds by ``max_target_jump_m`` and ``max_target_drift_v_m``). If the two bounds cross (a sleeve estimate
-  more than the radius above the arming position), the clearance wins: ``z_min = z_max``;
+  by the estimate's error, which guidance bounds by ``max_target_jump_m`` and ``max_target_drift_v_m``).
+  If the two bounds cross (a sleeve estimate more than the radius above the arming position), the
+  clearance wins: ``z_min = z_max``;
 - every number finite; the yaw wrapped onto [-pi, pi);
 - at most ``step_limit_m`` (3-D) from the last emitted setpoint: ``max_step_m``, and never more than twice
   the largest move the speed limits allow in the longest tick the controller plans (2 / ``rate_hz``): 0.09 m
