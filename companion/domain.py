@@ -53,6 +53,9 @@ def normalize_angle_half_pi(angle_rad: float) -> float:
     return -math.pi / 2.0 if a >= math.pi / 2.0 else a
 
 
+MAX_FOCAL_PER_WIDTH = 1000.0  # a focal length above this many image widths is not a camera (FOV < 0.06 deg)
+
+
 @dataclass(frozen=True)
 class CameraIntrinsics:
     """Pinhole intrinsics of the (colour) image that depth is aligned to."""
@@ -70,6 +73,18 @@ class CameraIntrinsics:
             raise ValueError(f"image size must be positive, got {self.width_px}x{self.height_px}")
         if not (self.fx_px > 0 and self.fy_px > 0):
             raise ValueError(f"focal lengths must be positive, got fx={self.fx_px} fy={self.fy_px}")
+        # finite and plausible: an infinite or absurd focal length (a field of view under ~0.06 deg) would turn
+        # every pixel into one ray, and a non-finite principal point every ray into NaN
+        f_max_x, f_max_y = MAX_FOCAL_PER_WIDTH * self.width_px, MAX_FOCAL_PER_WIDTH * self.height_px
+        if not (self.fx_px <= f_max_x and self.fy_px <= f_max_y):
+            raise ValueError(f"focal lengths must be finite and at most {MAX_FOCAL_PER_WIDTH:g} x the image size, "
+                             f"got fx={self.fx_px} fy={self.fy_px} for {self.width_px}x{self.height_px}")
+        w, h = self.width_px, self.height_px
+        if not (-w <= self.cx_px <= 2 * w and -h <= self.cy_px <= 2 * h):
+            raise ValueError(f"principal point must be finite and near the image, got cx={self.cx_px} cy={self.cy_px} "
+                             f"for {self.width_px}x{self.height_px}")
+        if not all(math.isfinite(k) for k in self.distortion):
+            raise ValueError(f"distortion coefficients must be finite, got {self.distortion}")
 
     @property
     def hfov_rad(self) -> float:

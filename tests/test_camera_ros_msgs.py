@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -92,8 +93,8 @@ def test_corrupt_compressed_colour_is_a_recording_error() -> None:
 
 
 @settings(max_examples=40, deadline=None)
-@given(fx=st.floats(1.0, 5000.0), fy=st.floats(1.0, 5000.0), cx=st.floats(-100, 2000),
-       cy=st.floats(-100, 2000), dist=st.one_of(st.just(()), st.tuples(*[st.floats(-1, 1)] * 5)),
+@given(fx=st.floats(1.0, 5000.0), fy=st.floats(1.0, 5000.0), cx=st.floats(-100, 1696),
+       cy=st.floats(-100, 960), dist=st.one_of(st.just(()), st.tuples(*[st.floats(-1, 1)] * 5)),
        t_ns=st.integers(0, 2**31 * 10**9 - 1))
 def test_camera_info_round_trips_intrinsics_and_stamp(fx: float, fy: float, cx: float, cy: float,
                                                       dist: tuple[float, ...], t_ns: int) -> None:
@@ -141,3 +142,15 @@ def test_camera_info_of_a_model_opencv_would_misread_is_refused(model: str, d: t
         ros_msgs.intrinsics_from_camera_info(cdr_round_trip(ros_msgs.CAMERA_INFO, msg), "f.mcap: topic /info")
     msg |= {"d": [0.0] * len(d)}  # without distortion the model does not matter
     assert ros_msgs.intrinsics_from_camera_info(cdr_round_trip(ros_msgs.CAMERA_INFO, msg), "f").distortion == ()
+
+
+@pytest.mark.parametrize(("i", "v"), [(0, math.inf), (0, 1e12), (4, math.inf), (2, math.nan), (5, -math.inf)])
+def test_camera_info_with_an_infinite_or_absurd_k_is_refused_not_flown_on(i: int, v: float) -> None:
+    """fx = inf (or 1e12) passed the positive check and gave a sleeve pose 0.4 m and 120 deg off that looked
+    valid; fx = fy = inf raised on every frame."""
+    m = ros_msgs.camera_info_msg(CameraIntrinsics(848, 480, 420.0, 421.0, 424.0, 240.0), 5, "c")
+    k = list(m["k"])
+    k[i] = v
+    m["k"] = k
+    with pytest.raises(RecordingError, match=r"camera info is not usable: (focal lengths|principal point)"):
+        ros_msgs.intrinsics_from_camera_info(cdr_round_trip(ros_msgs.CAMERA_INFO, m), "f.mcap: topic /info")

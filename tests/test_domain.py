@@ -108,3 +108,24 @@ def test_touches_border_measures_the_margin_the_same_on_every_side(gap_px: float
     bottom = OrientedBox(424.0, H - 0.5 - g - n / 2, n, 10.0, math.pi / 2)
     got = [b.touches_border(W, H, 2.0) for b in (left, right, top, bottom)]
     assert got == [g < 2.0] * 4
+
+
+@pytest.mark.parametrize(
+    ("args", "why"),
+    [
+        ((848, 480, math.inf, 420.0, 424.0, 240.0), "focal lengths must be finite"),
+        ((848, 480, 420.0, 1e12, 424.0, 240.0), "focal lengths must be finite"),
+        ((848, 480, 0.0, 420.0, 424.0, 240.0), "focal lengths must be positive"),
+        ((848, 480, 420.0, 420.0, math.nan, 240.0), "principal point"),
+        ((848, 480, 420.0, 420.0, 424.0, 1e6), "principal point"),
+        ((0, 480, 420.0, 420.0, 424.0, 240.0), "image size"),
+    ],
+)
+def test_camera_intrinsics_refuse_what_no_camera_has(args: tuple, why: str) -> None:
+    from companion.domain import CameraIntrinsics
+
+    with pytest.raises(ValueError, match=why):
+        CameraIntrinsics(*args)
+    with pytest.raises(ValueError, match="distortion"):
+        CameraIntrinsics(848, 480, 420.0, 420.0, 424.0, 240.0, (0.1, math.nan, 0.0, 0.0, 0.0))
+    CameraIntrinsics(848, 480, 1.0, 1.0, -100.0, 2 * 480.0)  # wide and off-centre, but a camera

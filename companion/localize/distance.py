@@ -101,6 +101,8 @@ def sleeve_distance(depth_m: npt.NDArray[np.floating], box: OrientedBox, intrins
     rx, ry, rz = rx / rn, ry / rn, 1.0 / rn
     ax, ay = ca / intrinsics.fx_px, sa / intrinsics.fy_px  # axis direction at constant depth
     an = math.hypot(ax, ay)
+    if not (an > 0.0 and math.isfinite(an)):  # (a NaN angle; finite, positive focal lengths give an > 0)
+        return None
     ax, ay = ax / an, ay / an
     # |r x a| with a = (ax, ay, 0)
     sin_ra = math.sqrt((rz * ay) ** 2 + (rz * ax) ** 2 + (rx * ay - ry * ax) ** 2)
