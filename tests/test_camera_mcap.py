@@ -338,7 +338,7 @@ def test_pairer_pairs_within_tolerance_in_order_without_reuse(color: list[int], 
     # an unpaired colour had no depth within tolerance that was free and would not cross another pair
     used = set(di)
     for i, tc in enumerate(color):
-        if i in ci:
+        if i in ci or tc in color[:i]:  # (a repeated colour stamp is dropped: the same frame again)
             continue
         for j, td in enumerate(depth):
             crosses = any((c < i and d > j) or (c > i and d < j) for _, c, _, d in pairs)
@@ -356,6 +356,19 @@ def test_pairer_matches_every_twin_when_jitter_is_below_half_the_period(n: int, 
         pairs += p.push_color(t, i)
     pairs += p.flush()
     assert [(c, d) for _, c, _, d in pairs] == [(i, i) for i in range(n)]
+
+
+def test_a_frame_written_twice_comes_out_once(tmp_path: Path) -> None:
+    """The same colour and depth stamps twice in a recording: the frame used to come out twice with one
+    ``t_ns``, and the tracker fused the copies as independent observations (a narrower, wrong sigma)."""
+    frames = make_frames(3)
+    p = tmp_path / "dup.mcap"
+    with McapWriter(p) as w:
+        for f in (frames[0], frames[1], frames[1], frames[2]):
+            w.write_frame(f)
+    src = McapSource(p)
+    got = list(src.frames_sync())
+    assert [f.t_ns for f in got] == [f.t_ns for f in frames]
 
 
 def test_a_truncated_file_still_counts_the_unpaired_images_at_its_end(tmp_path: Path) -> None:

@@ -182,7 +182,9 @@ def _scan_topics(p: Path) -> tuple[dict[str, str], RecordingTruncatedError | Non
 
 class StampPairer(Generic[T, U]):
     """Pairs two stamped streams (colour ``T``, depth ``U``): each colour takes the nearest depth within
-    ``tolerance_ns``, never reusing a depth, in stamp order. Streams must be (roughly) increasing.
+    ``tolerance_ns``, never reusing a depth, in stamp order. Streams must be (roughly) increasing; a colour
+    stamped at or before the last colour (the same frame written twice, or one out of order) is dropped, so
+    that no frame reaches the tracker twice as if it were two observations.
 
     ``push_color``/``push_depth`` return the pairs that became certain; ``flush`` the rest at the end.
     A colour is decided only once no nearer depth can still arrive (a depth at or after its stamp was seen,
@@ -196,10 +198,15 @@ class StampPairer(Generic[T, U]):
         self._color: deque[tuple[int, T]] = deque()
         self._depth: deque[tuple[int, U]] = deque()
         self._last_depth_ns: int | None = None
+        self._last_color_ns: int | None = None
         self.dropped_color = 0
         self.dropped_depth = 0
 
     def push_color(self, t_ns: int, item: T) -> list[tuple[int, T, int, U]]:
+        if self._last_color_ns is not None and t_ns <= self._last_color_ns:
+            self.dropped_color += 1
+            return []
+        self._last_color_ns = t_ns
         self._color.append((t_ns, item))
         if len(self._color) > self.max_pending:
             self._color.popleft()
