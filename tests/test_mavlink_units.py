@@ -224,4 +224,8 @@ def test_history_returns_none_before_its_start_and_the_newest_state_after_its_en
     # with an age limit, a frame later than the newest state by more than the limit gets no pose at all
     assert h.at(500, max_age_ns=100).t_ns == 400  # type: ignore[union-attr]
     assert h.at(501, max_age_ns=100) is None
-    assert h.at(250, max_age_ns=1).p_ned_m[0] == pytest.approx(2.5)  # type: ignore[union-attr]
+    # inside the history it interpolates only across a gap no longer than the limit (positions lost in between
+    # would make the straight line a guess)
+    assert h.at(250, max_age_ns=100).p_ned_m[0] == pytest.approx(2.5)  # type: ignore[union-attr]
+    assert h.at(250, max_age_ns=99) is None
+    assert h.at(300, max_age_ns=1).p_ned_m[0] == 3.0  # type: ignore[union-attr]  # (a sample itself)

@@ -50,9 +50,11 @@ class StateHistory:
     def at(self, t_ns: int, max_age_ns: int | None = None) -> VehicleState | None:
         """The state at ``t_ns``.
 
-        Inside the history: interpolated (the result carries ``t_ns``). After the newest state: the newest
-        state itself, unchanged (no extrapolation; its ``t_ns`` tells the caller how old it is), or None when
-        it is more than ``max_age_ns`` older than ``t_ns``. Before the oldest state, or with no history: None.
+        Inside the history: interpolated (the result carries ``t_ns``), or None when the two states around
+        ``t_ns`` are more than ``max_age_ns`` apart (positions were lost in between: a straight line across
+        the gap is a guess). After the newest state: the newest state itself, unchanged (no extrapolation;
+        its ``t_ns`` tells the caller how old it is), or None when it is more than ``max_age_ns`` older than
+        ``t_ns``. Before the oldest state, or with no history: None.
         """
         if not self._states:
             return None
@@ -66,4 +68,6 @@ class StateHistory:
         a, b = self._states[i - 1], self._states[i]
         if a.t_ns == t_ns:
             return a
+        if max_age_ns is not None and b.t_ns - a.t_ns > max_age_ns:
+            return None
         return interpolate_state(a, b, t_ns)

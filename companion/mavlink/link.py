@@ -292,7 +292,8 @@ class MavLink:
 
     def vehicle_state_at(self, t_ns: int, max_age_s: float | None = None) -> VehicleState | None:
         """Interpolated state at ``t_ns`` (see ``StateHistory.at``: newest state if later, None if older).
-        With ``max_age_s``: None also when ``t_ns`` is more than that after the newest state."""
+        With ``max_age_s``: None also when ``t_ns`` is more than that after the newest state, or falls in a
+        gap between two states longer than that."""
         return self._history.at(t_ns, None if max_age_s is None else round(max_age_s * 1e9))
 
     # ------------------------------------------------------------------------------------------ writing
