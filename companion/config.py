@@ -418,6 +418,12 @@ def _cross_check(cfg: Config, where: str, recorded: bool = False) -> None:
                 check_baud(m.baud, f"mavlink.baud for {url}")
             except LinkError as err:
                 raise ConfigError(f"{where}: mavlink.baud: {err}") from err
+    if m.gcs_url is not None:
+        main_u, gcs_u = parse_url(m.url), parse_url(m.gcs_url)
+        listens = main_u.kind in ("udpin", "tcpin") and main_u.kind == gcs_u.kind and main_u.port == gcs_u.port
+        if main_u == gcs_u or (main_u.kind == "serial" == gcs_u.kind and main_u.host == gcs_u.host) or listens:
+            raise ConfigError(f"{where}: mavlink.gcs_url: {m.gcs_url} is the same endpoint as mavlink.url "
+                              f"{m.url}; the direct ground-station link needs its own")
     for key in ("expected_length_m", "expected_diameter_m"):
         lo, hi = getattr(cfg.localization, key)
         if not 0 < lo < hi:

@@ -24,7 +24,7 @@ apt-get install -y "$(basename "$py")-venv" libusb-1.0-0
 "$prefix/venv/bin/pip" install "$src[realsense]" || "$prefix/venv/bin/pip" install "$src"
 install -d -m 0755 /etc/companion
 [ -f /etc/companion/config.yaml ] || install -m 0644 "$src/deploy/config.yaml" /etc/companion/config.yaml
-"$prefix/venv/bin/companion" config check /etc/companion/config.yaml
+"$prefix/venv/bin/companion" config check --without-key /etc/companion/config.yaml
 install -m 0644 "$src/deploy/99-realsense-d455.rules" /etc/udev/rules.d/99-realsense-d455.rules
 udevadm control --reload-rules && udevadm trigger || true
 install -m 0644 "$src/deploy/companion.service" /etc/systemd/system/companion.service

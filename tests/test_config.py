@@ -134,3 +134,33 @@ def test_cli_config_show_prints_a_loadable_config(tmp_path: Path, capsys):
     assert main(["config", "show"]) == 0
     shown = yaml.safe_load(capsys.readouterr().out)
     assert parse_config(shown) == Config()
+
+
+def test_cli_config_check_refuses_what_the_daemon_refuses_at_start(tmp_path: Path, capsys):
+    """Each of these passed `config check` and failed at `companion run`: under systemd a restart loop."""
+    def check(text: str, *extra: str) -> tuple[int, str, str]:
+        p = tmp_path / "c.yaml"
+        p.write_text(text)
+        rc = main(["config", "check", *extra, str(p)])
+        out, err = capsys.readouterr()
+        return rc, out, err.strip()
+
+    missing = tmp_path / "none.key"
+    rc, _, err = check(f"mavlink: {{signing_key_file: {missing}}}\n")
+    assert rc == 2 and err.endswith(f"{missing}: signing key file not found") and len(err.splitlines()) == 1
+    rc, out, _ = check(f"mavlink: {{signing_key_file: {missing}}}\n", "--without-key")
+    assert rc == 0 and "not checked: --without-key" in out
+    key = tmp_path / "open.key"
+    key.write_bytes(bytes(range(32)))
+    key.chmod(0o644)
+    rc, _, err = check(f"mavlink: {{signing_key_file: {key}}}\n")
+    assert rc == 2 and "mode 0644" in err and len(err.splitlines()) == 1
+    key.chmod(0o600)
+    assert check(f"mavlink: {{signing_key_file: {key}}}\n")[0] == 0
+    rc, _, err = check("camera: {source: synthetic, scenario: nosuch}\n")
+    assert rc == 2 and "nosuch" in err and len(err.splitlines()) == 1
+    for gcs in ("udpin:127.0.0.1:14999", "udpin:0.0.0.0:14999"):
+        rc, _, err = check(f"mavlink: {{url: 'udpin:127.0.0.1:14999', gcs_url: '{gcs}'}}\n")
+        assert rc == 2 and "mavlink.gcs_url" in err and "same endpoint" in err
+    assert check("mavlink: {url: 'udpin:127.0.0.1:14999', gcs_url: 'udpin:0.0.0.0:14560'}\n")[0] == 0
+    assert check("mavlink: {url: 'udpin:127.0.0.1:14999', gcs_url: 'tcpin:0.0.0.0:14999'}\n")[0] == 0
