@@ -19,6 +19,7 @@ exposure vary per frame.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -257,10 +258,37 @@ def iter_frames(
         yield sample_frame(seed, i, opts, cache[1])
 
 
+def _partial(path: Path) -> Path:
+    return path.with_name(path.name + ".partial")  # (no .png / .txt suffix: no loader takes it for a frame)
+
+
 def _imwrite(path: Path, img: np.ndarray, params: list[int]) -> None:
-    """cv2.imwrite, but a failure (disk full, read-only) is an error naming the file, not a missing image."""
-    if not cv2.imwrite(str(path), img, params):
+    """The image encoded as ``path``'s suffix says, written to a partial name and renamed over ``path`` (a
+    reader never sees a truncated image); a failure (disk full, read-only) is an error naming the file, not
+    a missing image, and leaves no partial file."""
+    tmp = _partial(path)
+    try:
+        ok, buf = cv2.imencode(path.suffix, img, params)
+        if ok:
+            tmp.write_bytes(buf.tobytes())
+            os.replace(tmp, path)
+    except (OSError, cv2.error):
+        ok = False
+    if not ok:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
         raise CompanionError(f"{path}: cannot write the image (disk full or not writable?)")
+
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = _partial(path)
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except OSError as err:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise CompanionError(f"{path}: cannot write: {err.strerror or err}") from err
 
 
 MANIFEST = "dataset.json"  # what a set directory holds: its seed and options, so shards stay one set
@@ -327,11 +355,14 @@ def generate_dataset(
     params = [cv2.IMWRITE_PNG_COMPRESSION, int(png_compression)]
     for fr in iter_frames(seed, n, start, opts):
         f = fr.result.frame
-        _imwrite(dirs["images"] / f"{fr.name}.png", f.color_bgr, params)
+        # every file whole (written under a partial name, then renamed), and the image, which makes the frame
+        # part of the set, last: a run stopped midway (Ctrl-C, disk full) never leaves an image without its
+        # label, which training and evaluation would read as a frame without a sleeve
         lines = [box_to_label_line(b, f.intrinsics.width_px, f.intrinsics.height_px) for b in fr.boxes]
-        (dirs["labels"] / f"{fr.name}.txt").write_text("".join(line + "\n" for line in lines))
+        _write_text(dirs["labels"] / f"{fr.name}.txt", "".join(line + "\n" for line in lines))
         if write_depth:
             mm = np.clip(np.round(f.depth_m * 1000.0), 0, 65535).astype(np.uint16)
             _imwrite(dirs["depth"] / f"{fr.name}.png", mm, params)
-        (dirs["meta"] / f"{fr.name}.json").write_text(json.dumps(fr.meta))
+        _write_text(dirs["meta"] / f"{fr.name}.json", json.dumps(fr.meta))
+        _imwrite(dirs["images"] / f"{fr.name}.png", f.color_bgr, params)
     return out

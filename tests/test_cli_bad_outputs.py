@@ -398,3 +398,23 @@ def test_a_usage_error_is_one_line_naming_the_argument(capsys: pytest.CaptureFix
 def test_help_still_prints_the_usage_and_exits_0(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["dataset", "synth", "--help"]) == 0
     assert "usage: companion dataset synth" in capsys.readouterr().out
+
+
+def test_dataset_synth_stopped_at_a_label_leaves_no_image_without_its_label(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The image was written first: a label write that failed (disk full) or a Ctrl-C between the two left an
+    image that training and evaluation read as a frame without a sleeve."""
+    out = tmp_path / "ds"
+    (out / "labels" / "s1_000000.txt").mkdir(parents=True)  # the first label cannot be written
+    assert main(["dataset", "synth", "--out", str(out), "--n", "1", "--seed", "1"]) == 2
+    assert "s1_000000.txt: cannot write" in one_error_line(capsys)
+    assert not list((out / "images").iterdir())
+    assert not list(out.rglob("*.partial"))
+    # and a whole run writes every file of every frame, none left partial
+    ok = tmp_path / "ok"
+    assert main(["dataset", "synth", "--out", str(ok), "--n", "2", "--seed", "1"]) == 0
+    names = sorted(p.stem for p in (ok / "images").glob("*.png"))
+    assert names == ["s1_000000", "s1_000001"]
+    assert sorted(p.stem for p in (ok / "labels").glob("*.txt")) == names
+    assert sorted(p.stem for p in (ok / "meta").glob("*.json")) == names
+    assert not list(ok.rglob("*.partial"))
