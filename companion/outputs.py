@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import contextlib
+import json
+import math
 import os
 import stat
 from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any
 
 from companion.errors import CompanionError
 
-__all__ = ["check_distinct_outputs", "check_output_dir", "check_output_file", "keep_mode", "rename_target",
-           "replace_atomic", "write_text_atomic", "writes_in_place"]
+__all__ = ["check_distinct_outputs", "check_output_dir", "check_output_file", "json_text", "keep_mode",
+           "rename_target", "replace_atomic", "write_text_atomic", "writes_in_place"]
 
 
 def _parent_writable(p: Path) -> None:
@@ -103,6 +106,22 @@ def keep_mode(old: Path, new: Path) -> None:
     """Give ``new`` the permission bits of ``old`` when ``old`` exists (a 0600 output stays 0600)."""
     with contextlib.suppress(FileNotFoundError):
         os.chmod(new, stat.S_IMODE(os.stat(old).st_mode))
+
+
+def _finite_or_null(x: Any) -> Any:
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite_or_null(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite_or_null(v) for v in x]
+    return x
+
+
+def json_text(obj: Any, indent: int | None = 1) -> str:
+    """Strict JSON (RFC 8259) for a ``--json`` output: a NaN or infinite float (a recall over no sleeves)
+    is ``null``; Python's default ``NaN`` / ``Infinity`` are not JSON and other readers refuse them."""
+    return json.dumps(_finite_or_null(obj), indent=indent, allow_nan=False)
 
 
 def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:

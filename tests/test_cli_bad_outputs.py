@@ -418,3 +418,26 @@ def test_dataset_synth_stopped_at_a_label_leaves_no_image_without_its_label(
     assert sorted(p.stem for p in (ok / "labels").glob("*.txt")) == names
     assert sorted(p.stem for p in (ok / "meta").glob("*.json")) == names
     assert not list(ok.rglob("*.partial"))
+
+
+def test_json_outputs_are_strict_json_with_null_for_what_is_not_a_number(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`eval detector --json` wrote a bare NaN (recall over no border sleeves), which is not JSON: other readers
+    (JavaScript's JSON.parse, jq) refuse the whole file."""
+    import json
+    import math
+
+    from companion.outputs import json_text
+
+    def strict(text: str) -> object:
+        return json.loads(text, parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
+
+    assert strict(json_text({"a": math.nan, "b": [1.0, -math.inf, (2, math.inf)], "c": "x"})) == {
+        "a": None, "b": [1.0, None, [2, None]], "c": "x"}
+    data = tmp_path / "set"
+    assert main(["dataset", "synth", "--out", str(data), "--n", "1", "--seed", "3", "--no-depth"]) == 0
+    out = tmp_path / "ev.json"
+    assert main(["eval", "detector", "--data", str(data), "--json", str(out)]) == 0
+    capsys.readouterr()
+    d = strict(out.read_text())
+    assert isinstance(d, dict) and {"precision", "recall", "map50", "n_images"} <= set(d)

@@ -8,7 +8,6 @@ every model sees the same machine load. The input is an 848x480 frame letterboxe
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
@@ -47,7 +46,7 @@ def _run(args: argparse.Namespace) -> int:
     from companion.errors import CompanionError, first_line
     from companion.infer.bench import bench_models, spin_settings
     from companion.infer.detector import shipped_model_path
-    from companion.outputs import check_output_file, write_text_atomic
+    from companion.outputs import check_output_file, json_text, write_text_atomic
 
     if args.runs < 1 or args.warmup < 0 or not 1 <= args.threads <= 64:
         raise CompanionError(f"--runs, --warmup, --threads: expected >= 1, >= 0, 1 to 64, got {args.runs}, "
@@ -80,5 +79,5 @@ def _run(args: argparse.Namespace) -> int:
             f"input {r['input_w']}x{r['input_h']}, {r['size_mb']:.2f} MB)"
         )
     if args.json:
-        write_text_atomic(args.json, json.dumps(res, indent=1))
+        write_text_atomic(args.json, json_text(res, indent=1))
     return 0

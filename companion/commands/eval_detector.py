@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -41,7 +40,7 @@ def _run(args: argparse.Namespace) -> int:
         synthetic_held_out,
     )
     from companion.infer.detector import Detector
-    from companion.outputs import check_output_file, write_text_atomic
+    from companion.outputs import check_output_file, json_text, write_text_atomic
 
     if args.n is not None and args.n < 1:
         raise CompanionError(f"--n: expected a positive number of images, got {args.n}")
@@ -91,6 +90,6 @@ def _run(args: argparse.Namespace) -> int:
               f"{ig['precision']:.4f} recall {ig['recall']:.4f} mAP@0.5 {ig['map50']:.4f} ({ig['fp']} false "
               f"positives left)")
     if args.json:
-        write_text_atomic(args.json, json.dumps(d, indent=1))
+        write_text_atomic(args.json, json_text(d, indent=1))
         print(f"wrote {args.json}", file=sys.stdout)
     return 0

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Any
 
@@ -36,7 +35,7 @@ def _run(args: argparse.Namespace) -> int:
     from companion.config import load_config
     from companion.errors import ConfigError
     from companion.evaluation.localization_eval import evaluate_localization
-    from companion.outputs import check_output_file, write_text_atomic
+    from companion.outputs import check_output_file, json_text, write_text_atomic
 
     if args.n < 2:
         raise ConfigError(f"--n: expected at least 2 frames, got {args.n}")
@@ -75,5 +74,5 @@ def _run(args: argparse.Namespace) -> int:
           f"{res.refine_ms_median:.2f} ms per detection" +
           (f"; fallbacks: {res.fallback_reasons}" if res.fallback_reasons else ""), file=out)
     if args.json:
-        write_text_atomic(args.json, json.dumps(d, indent=2) + "\n")
+        write_text_atomic(args.json, json_text(d, indent=2) + "\n")
     return 0

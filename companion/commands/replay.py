@@ -17,7 +17,6 @@ and the command exits 1. Other bad input (not a recording, no camera topics, ...
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -28,7 +27,7 @@ from companion.camera.base import open_recording
 from companion.camera.mcap_source import McapSource, _scan_topics, check_mcap_file
 from companion.config import Config, load_config
 from companion.errors import CompanionError, RecordingError
-from companion.outputs import check_distinct_outputs, check_output_dir, check_output_file, write_text_atomic
+from companion.outputs import check_distinct_outputs, check_output_dir, check_output_file, json_text, write_text_atomic
 from companion.pipeline import BoxDetector
 from companion.replay import (  # FrameStats, Gap, frame_stats: kept importable from here
     GAP_FACTOR,
@@ -231,7 +230,7 @@ def run(args: argparse.Namespace) -> int:
     s["notes"] = notes + s["notes"]
     _print_report(result, s, notes)
     if args.json:  # atomic: a full disk is one error line, and an older summary stays as it was
-        write_text_atomic(args.json, json.dumps(s, indent=2) + "\n")
+        write_text_atomic(args.json, json_text(s, indent=2) + "\n")
     if args.report:
         files = write_report(result, args.report, s)
         print(f"  report: {len(files)} files in {args.report}")

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import logging
 import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from companion.errors import CompanionError
-from companion.outputs import check_distinct_outputs, check_output_file, replace_atomic, write_text_atomic
+from companion.outputs import check_distinct_outputs, check_output_file, json_text, replace_atomic, write_text_atomic
 
 if TYPE_CHECKING:
     from companion.sim.scenario import Scenario
@@ -149,7 +148,7 @@ def _sim(args: argparse.Namespace) -> int:
     result = asyncio.run(run_scenario(scenario, cfg, detector, args.record, args.run))
     print(_table(result))
     if args.json:
-        write_text_atomic(args.json, json.dumps(result.to_json(), indent=2))
+        write_text_atomic(args.json, json_text(result.to_json(), indent=2))
     if args.plot:
         _plot(result, args.plot)
     return 0 if all(r.success for r in result.runs) else 1
