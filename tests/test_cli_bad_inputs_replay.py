@@ -346,3 +346,21 @@ def test_a_recording_made_before_the_heartbeat_timeout_split_replays_with_what_i
     assert cfg.mavlink.heartbeat_timeout_s == 1.5
     with pytest.raises(ConfigError, match="heartbeat_timeout_s: expected more than twice"):
         parse_config(old | {"guidance": {**old["guidance"], "heartbeat_timeout_s": 1.5}})  # a deployment
+
+
+def test_a_model_named_by_the_recordings_stored_configuration_is_named_as_such(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The recording's own configuration names a model this machine lacks: the line says where the path
+    came from and how to give another, not only "not found"."""
+    from companion.config import Config, config_to_dict
+
+    d = config_to_dict(Config())
+    d["detector"]["model"] = str(tmp_path / "custom.onnx")  # type: ignore[index]
+    p = bag(tmp_path / "stored.mcap", 2, metadata={"config": json.dumps(d)})
+    assert main(["replay", str(p)]) == 2
+    line = one_error_line(capsys)
+    assert "custom.onnx: detector model not found" in line
+    assert "configuration stored in the recording" in line and "--model" in line
+    (tmp_path / "adir.onnx").mkdir()
+    assert main(["replay", str(p), "--model", str(tmp_path / "adir.onnx")]) == 2
+    assert "adir.onnx: detector model is a directory" in one_error_line(capsys)

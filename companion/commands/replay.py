@@ -26,7 +26,7 @@ from companion.camera import ros_msgs
 from companion.camera.base import open_recording
 from companion.camera.mcap_source import McapSource, _scan_topics, check_mcap_file
 from companion.config import Config, load_config
-from companion.errors import CompanionError, RecordingError
+from companion.errors import CompanionError, ModelError, RecordingError
 from companion.outputs import check_distinct_outputs, check_output_dir, check_output_file, json_text, write_text_atomic
 from companion.pipeline import BoxDetector
 from companion.replay import (  # FrameStats, Gap, frame_stats: kept importable from here
@@ -130,7 +130,13 @@ def _detector(args: argparse.Namespace, cfg: Config, side: SideChannels,
         notes.append(f"no detector model ({shipped_model_path()} not found; give --model M.onnx, or "
                      "--detections recorded for our own recordings): frames report only")
         return None, "none"
-    det = Detector(args.model, cfg.detector)
+    try:
+        det = Detector(args.model, cfg.detector)
+    except ModelError as err:
+        if args.model or not cfg.detector.model or args.config is not None:
+            raise
+        raise ModelError(f"{err} (detector.model of the configuration stored in the recording; give --model "
+                         "M.onnx, or --config FILE)") from err
     return det, f"model {det.model_path.name}"
 
 

@@ -95,6 +95,8 @@ class Detector:
             else (Path(self.cfg.model) if self.cfg.model else shipped_model_path())
         )
         self.model_path = path
+        if path.is_dir():
+            raise ModelError(f"{path}: detector model is a directory, not an ONNX file")
         if not path.is_file():
             raise ModelError(f"{path}: detector model not found")
         so = ort.SessionOptions()
