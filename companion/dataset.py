@@ -19,7 +19,6 @@ exposure vary per frame.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import math
@@ -35,6 +34,7 @@ import numpy.typing as npt
 from companion.domain import PIXEL_CENTRE, OrientedBox
 from companion.errors import CompanionError
 from companion.geometry import R_BODY_CAM_DOWN, quat_from_euler, quat_to_matrix
+from companion.outputs import replace_atomic
 from companion.sim.render import (
     RENDERER_VERSION,
     ImageEffects,
@@ -258,37 +258,21 @@ def iter_frames(
         yield sample_frame(seed, i, opts, cache[1])
 
 
-def _partial(path: Path) -> Path:
-    return path.with_name(path.name + ".partial")  # (no .png / .txt suffix: no loader takes it for a frame)
-
-
 def _imwrite(path: Path, img: np.ndarray, params: list[int]) -> None:
-    """The image encoded as ``path``'s suffix says, written to a partial name and renamed over ``path`` (a
-    reader never sees a truncated image); a failure (disk full, read-only) is an error naming the file, not
-    a missing image, and leaves no partial file."""
-    tmp = _partial(path)
+    """The image encoded as ``path``'s suffix says, written whole (``replace_atomic``: a partial file renamed
+    over ``path``, so a reader never sees a truncated image); a failure (disk full, read-only) is an error
+    naming the file, not a missing image, and leaves no partial file."""
+    ok, buf = cv2.imencode(path.suffix, img, params)
     try:
-        ok, buf = cv2.imencode(path.suffix, img, params)
-        if ok:
-            tmp.write_bytes(buf.tobytes())
-            os.replace(tmp, path)
-    except (OSError, cv2.error):
-        ok = False
-    if not ok:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise CompanionError(f"{path}: cannot write the image (disk full or not writable?)")
+        if not ok:
+            raise CompanionError(f"{path}: cannot encode")
+        replace_atomic(path, lambda tmp: tmp.write_bytes(buf.tobytes()))
+    except CompanionError as err:
+        raise CompanionError(f"{path}: cannot write the image (disk full or not writable?)") from err
 
 
 def _write_text(path: Path, text: str) -> None:
-    tmp = _partial(path)
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    except OSError as err:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise CompanionError(f"{path}: cannot write: {err.strerror or err}") from err
+    replace_atomic(path, lambda tmp: tmp.write_text(text))  # whole, or an error naming ``path``
 
 
 MANIFEST = "dataset.json"  # what a set directory holds: its seed and options, so shards stay one set
@@ -355,7 +339,7 @@ def generate_dataset(
     params = [cv2.IMWRITE_PNG_COMPRESSION, int(png_compression)]
     for fr in iter_frames(seed, n, start, opts):
         f = fr.result.frame
-        # every file whole (written under a partial name, then renamed), and the image, which makes the frame
+        # every file whole (``replace_atomic``: a partial name, then renamed), and the image, which makes the frame
         # part of the set, last: a run stopped midway (Ctrl-C, disk full) never leaves an image without its
         # label, which training and evaluation would read as a frame without a sleeve
         lines = [box_to_label_line(b, f.intrinsics.width_px, f.intrinsics.height_px) for b in fr.boxes]

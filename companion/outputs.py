@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import os
 import stat
 from collections.abc import Callable, Iterable
@@ -108,20 +107,12 @@ def keep_mode(old: Path, new: Path) -> None:
         os.chmod(new, stat.S_IMODE(os.stat(old).st_mode))
 
 
-def _finite_or_null(x: Any) -> Any:
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: _finite_or_null(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite_or_null(v) for v in x]
-    return x
-
-
 def json_text(obj: Any, indent: int | None = 1) -> str:
     """Strict JSON (RFC 8259) for a ``--json`` output: a NaN or infinite float (a recall over no sleeves)
     is ``null``; Python's default ``NaN`` / ``Infinity`` are not JSON and other readers refuse them."""
-    return json.dumps(_finite_or_null(obj), indent=indent, allow_nan=False)
+    from companion.camera.mcap_writer import to_jsonable  # (non-finite floats -> None)
+
+    return json.dumps(to_jsonable(obj), indent=indent, allow_nan=False)
 
 
 def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
