@@ -501,7 +501,7 @@ class MavLink:
                 return
             self._q_ned_frd, self._att_time_boot_ms = q_new, tb
             self._q_t_ns = now_ns
-            same_sample = int(msg.time_boot_ms) == self._lpn_time_boot_ms
+            same_sample = tb == self._lpn_time_boot_ms
             pending, self._pending = self._pending, None
             if pending is not None:
                 if same_sample:  # the position that waited for this attitude
