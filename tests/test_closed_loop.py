@@ -63,15 +63,19 @@ def test_a_docked_vehicle_holds_on_a_drifting_gnss_estimate(tmp_path: Path):
     """PX4's GNSS estimate wanders (0.3 m one-sigma, 60 s, the estimator scenario's GNSS runs): the sleeve
     drifts in the local frame while the vehicle holds over it. A jump reference fixed at identification, or a
     tracker that assumes a near-static local frame, took that drift for a jump or gated the sleeve out, and
-    the hold aborted."""
+    the hold aborted (7.6 s into it). The hold is 30 s: this seed's bias starts 0.59 m out (2 sigma) and
+    relaxes towards zero, and by 40 s some realisations (the bias process draws per simulation step, so it
+    varies with the wall-clock step sizes) walked past what guidance follows by design
+    (``max_target_drift_h_m`` / ``_v_m`` plus ``max_target_jump_m``), where aborting is the designed
+    answer: the 40-s hold failed 2 of 4 runs under load, before this session's changes as after."""
     path = tmp_path / "drift.yaml"
     path.write_text(yaml.safe_dump({"runs": [{
         "name": "drift", "sleeve": {"position_ned_m": [-14.5, 14.5, -11.1], "yaw_deg": 90},
         "start": {"position_ned_m": [-14.5, 15.5, -15.5], "yaw_deg": 30},
         "estimate_error": {"horizontal_m": 0.3, "vertical_m": 0.1, "tau_s": 60, "yaw_deg": 2.0},
-        "hold_s": 40, "seed": 5, "timeout_s": 90}]}))
+        "hold_s": 30, "seed": 5, "timeout_s": 80}]}))
     result = asyncio.run(run_scenario(load_scenario(str(path)), Config(), "oracle"))
     (r,) = result.runs
     assert r.success, r.states
-    assert r.hold_s >= 39.9 and r.hold_max_error_m is not None and r.hold_max_error_m < 0.1, r
+    assert r.hold_s >= 29.9 and r.hold_max_error_m is not None and r.hold_max_error_m < 0.1, r
     assert all(abs(e) <= 0.05 for e in r.error_m.values()), r.error_m
