@@ -43,6 +43,10 @@ def test_the_widened_model_gives_the_same_outputs_in_eval_mode() -> None:
 def test_the_widened_model_gives_the_same_training_outputs_and_its_new_channels_get_gradients() -> None:
     m = _trained_like(SPEC).train()
     w = widen(m, 0.1875, 48).train()
+    _assert_same_training_outputs_and_new_stem_channels_learn(m, w)
+
+
+def _assert_same_training_outputs_and_new_stem_channels_learn(m: OBBModel, w: OBBModel) -> None:
     x = torch.rand(2, 3, 64, 96)
     ra, rb = m(x), w(x)
     for k in ("box", "cls", "angle"):
@@ -50,7 +54,7 @@ def test_the_widened_model_gives_the_same_training_outputs_and_its_new_channels_
     rb["cls"].sum().backward()
     g = w.b0.conv.weight.grad
     assert g is not None
-    assert float(g[8:].abs().sum()) > 0.0  # the channels that did not exist before learn
+    assert float(g[8:].abs().sum()) > 0.0  # the stem channels that did not exist before learn
 
 
 def test_the_fused_widened_model_matches_too() -> None:
@@ -91,13 +95,8 @@ def test_a_wider_stem_alone_gives_the_same_outputs_and_its_new_channels_learn() 
     w = widen(m, 0.125, 32, stem_ch=16).train()
     assert w.spec.stem_ch == 16 and w.b0.conv.out_channels == 16 and w.b1.conv.in_channels == 16
     assert w.b1.conv.out_channels == m.b1.conv.out_channels  # nothing else widened
+    _assert_same_training_outputs_and_new_stem_channels_learn(m, w)
     x = torch.rand(2, 3, 64, 96)
-    ra, rb = m(x), w(x)
-    for k in ("box", "cls", "angle"):
-        assert torch.allclose(ra[k], rb[k], atol=1e-4, rtol=1e-5), k
-    rb["cls"].sum().backward()
-    g = w.b0.conv.weight.grad
-    assert g is not None and float(g[8:].abs().sum()) > 0.0
     with torch.no_grad():
         assert torch.allclose(m.eval()(x), w.eval().fuse()(x), atol=1e-4, rtol=1e-5)
 
